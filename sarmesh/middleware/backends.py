@@ -15,7 +15,14 @@ from urllib.parse import parse_qsl, urlsplit
 
 from sarmesh.errors import BackendLoadError, ConfigError, UnknownBackendError
 
-_BUILTIN: dict[str, dict[str, str]] = {}
+#: Built-in backends, by family. Like python-can's interface table: names only, nothing imported here.
+_BUILTIN: dict[str, dict[str, str]] = {
+    "agent": {
+        "kinematic": "sarmesh.agents.kinematic:KinematicAgent",
+        "segway": "sarmesh.agents.segway.agent:SegwayAgent",
+        "drone": "sarmesh.agents.drone.agent:DroneAgent",
+    },
+}
 
 
 @dataclass(frozen=True)
@@ -64,6 +71,21 @@ def schemes(family: str) -> dict[str, str]:
     return known
 
 
+def resolve(family: str, name: str) -> Any:
+    """Import and return the object registered as ``name`` in ``family`` (a scheme or a type name)."""
+    known = schemes(family)
+    target = known.get(name.lower())
+    if target is None:
+        choices = ", ".join(sorted(known)) or "none registered"
+        raise UnknownBackendError(f"no {family} backend named {name!r} ({choices})")
+    module_name, _, attr = target.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+        return getattr(module, attr)
+    except (ImportError, AttributeError) as exc:
+        raise BackendLoadError(f"{family} backend {name!r} ({target}) failed to load: {exc}") from exc
+
+
 def load(family: str, url: str) -> tuple[Any, BackendURL]:
     """Import and return the class registered for the URL's scheme, with the parsed URL.
 
@@ -71,15 +93,7 @@ def load(family: str, url: str) -> tuple[Any, BackendURL]:
     the module or its hardware library fails to import.
     """
     parsed = parse_url(url)
-    known = schemes(family)
-    target = known.get(parsed.scheme)
-    if target is None:
-        choices = ", ".join(sorted(known)) or "none registered"
-        raise UnknownBackendError(f"no {family} backend for scheme {parsed.scheme!r} in {url!r} ({choices})")
-    module_name, _, attr = target.partition(":")
     try:
-        module = importlib.import_module(module_name)
-        cls = getattr(module, attr)
-    except (ImportError, AttributeError) as exc:
-        raise BackendLoadError(f"{family} backend {parsed.scheme!r} ({target}) failed to load: {exc}") from exc
-    return cls, parsed
+        return resolve(family, parsed.scheme), parsed
+    except UnknownBackendError as exc:
+        raise UnknownBackendError(f"{exc} (in {url!r})") from exc

@@ -1,0 +1,150 @@
+"""Child processes with explicit lifetimes (demo and multi-process tests) and free loopback ports."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Self
+
+from sarmesh.errors import SarmeshError
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    """A port on 127.0.0.1 free right now (the kernel picks it, so parallel runs do not collide)."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def endpoint(port: int) -> str:
+    """The Zenoh loopback TCP endpoint for ``port``."""
+    return f"tcp/127.0.0.1:{port}"
+
+
+class Child:
+    """One ``python -m sarmesh ...`` child; output is collected and searchable."""
+
+    def __init__(self, name: str, argv: Sequence[str], env: dict[str, str] | None = None) -> None:
+        self.name = name
+        self.argv = [sys.executable, "-m", "sarmesh", *argv]
+        self.lines: list[str] = []
+        self._cond = threading.Condition()
+        full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+        self.proc = subprocess.Popen(
+            self.argv,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=full_env,
+            start_new_session=True,
+        )
+        self._reader = threading.Thread(target=self._read, args=(self.proc.stdout,), name=f"child-{name}", daemon=True)
+        self._reader.start()
+
+    def _read(self, stream: IO[str] | None) -> None:
+        if stream is None:
+            return
+        for line in stream:
+            with self._cond:
+                self.lines.append(line.rstrip("\n"))
+                self._cond.notify_all()
+        with self._cond:
+            self._cond.notify_all()
+
+    def wait_for(self, text: str, timeout_s: float = 20.0) -> str:
+        """Block until a line containing ``text`` appears; raise with the output so far if it does not."""
+        deadline = time.monotonic() + timeout_s
+        seen = 0
+        with self._cond:
+            while True:
+                for line in self.lines[seen:]:
+                    if text in line:
+                        return line
+                seen = len(self.lines)
+                left = deadline - time.monotonic()
+                if left <= 0 or (self.proc.poll() is not None and not self._reader.is_alive()):
+                    tail = "\n".join(self.lines[-30:])
+                    raise SarmeshError(f"{self.name}: no line with {text!r} (exit {self.proc.poll()}):\n{tail}")
+                self._cond.wait(min(left, 0.5))
+
+    def output(self) -> str:
+        """Everything the child printed so far."""
+        with self._cond:
+            return "\n".join(self.lines)
+
+    def kill(self, sig: int = signal.SIGKILL) -> None:
+        """Send ``sig`` to the child's whole process group."""
+        if self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, sig)
+            except ProcessLookupError:
+                pass
+
+    def stop(self, timeout_s: float = 5.0) -> int:
+        """SIGTERM, then SIGKILL after ``timeout_s``; return the exit code. Idempotent."""
+        if self.proc.poll() is None:
+            self.kill(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.kill(signal.SIGKILL)
+                self.proc.wait(timeout_s)
+        self._reader.join(timeout=2.0)
+        return self.proc.returncode
+
+
+class ProcessGroup:
+    """Children that all stop when the group closes, plus a temp directory for their config files."""
+
+    def __init__(self) -> None:
+        self.children: list[Child] = []
+        self._tmp = tempfile.TemporaryDirectory(prefix="sarmesh-")
+        self.dir = Path(self._tmp.name)
+
+    def write(self, name: str, text: str) -> Path:
+        """Write a file (e.g. a TOML config) into the group's directory."""
+        path = self.dir / name
+        path.write_text(text)
+        return path
+
+    def start(self, name: str, argv: Sequence[str], env: dict[str, str] | None = None) -> Child:
+        """Start ``python -m sarmesh <argv>``."""
+        child = Child(name, argv, env)
+        self.children.append(child)
+        return child
+
+    def close(self) -> None:
+        """Stop every child, then remove the directory. Idempotent."""
+        for child in reversed(self.children):
+            child.stop()
+        self.children.clear()
+        self._tmp.cleanup()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+def agent_toml(
+    mission: str, robot_id: str, listen: str, connect: Sequence[str], *, robot_type: str = "kinematic", backend: str
+) -> str:
+    """A minimal agent config: router on one loopback endpoint, multicast off."""
+    conn = ", ".join(f'"{c}"' for c in connect)
+    return (
+        f'[mission]\nid = "{mission}"\n\n'
+        f'[zenoh]\nmode = "router"\nlisten = ["{listen}"]\nconnect = [{conn}]\nmulticast = false\n\n'
+        f'[robot]\nid = "{robot_id}"\ntype = "{robot_type}"\nbackend = "{backend}"\n'
+    )
