@@ -99,6 +99,8 @@ class Child:
                 self.kill(signal.SIGKILL)
                 self.proc.wait(timeout_s)
         self._reader.join(timeout=2.0)
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
         return self.proc.returncode
 
 
@@ -139,12 +141,21 @@ class ProcessGroup:
 
 
 def agent_toml(
-    mission: str, robot_id: str, listen: str, connect: Sequence[str], *, robot_type: str = "kinematic", backend: str
+    mission: str,
+    robot_id: str,
+    listen: str,
+    connect: Sequence[str],
+    *,
+    robot_type: str = "kinematic",
+    backend: str,
+    lease_ms: int = 3000,
+    extra: str = "",
 ) -> str:
-    """A minimal agent config: router on one loopback endpoint, multicast off."""
+    """A minimal agent config: router on one loopback endpoint, multicast off; ``extra`` is appended TOML."""
     conn = ", ".join(f'"{c}"' for c in connect)
     return (
         f'[mission]\nid = "{mission}"\n\n'
-        f'[zenoh]\nmode = "router"\nlisten = ["{listen}"]\nconnect = [{conn}]\nmulticast = false\n\n'
-        f'[robot]\nid = "{robot_id}"\ntype = "{robot_type}"\nbackend = "{backend}"\n'
+        f'[zenoh]\nmode = "router"\nlisten = ["{listen}"]\nconnect = [{conn}]\nmulticast = false\n'
+        f"lease_ms = {lease_ms}\n\n"
+        f'[robot]\nid = "{robot_id}"\ntype = "{robot_type}"\nbackend = "{backend}"\n{extra}'
     )

@@ -169,6 +169,7 @@ class Registry:
             if entry is not None and (entry.telemetry is None or msg.stamp_ms >= entry.telemetry.stamp_ms):
                 entry.telemetry = msg
                 entry.telemetry_monotonic_s = time.monotonic()
+                self._changed.notify_all()
 
     # --- worker thread ---------------------------------------------------------------------------
     def _run(self) -> None:
@@ -269,7 +270,10 @@ class Registry:
         return sorted(found, key=lambda d: d.robot_id)
 
     def wait_for(self, predicate: Callable[[dict[str, RobotEntry]], bool], timeout_s: float) -> bool:
-        """Block until ``predicate(robots)`` holds or the timeout passes; return whether it held."""
+        """Block until ``predicate(robots)`` holds or the timeout passes; return whether it held.
+
+        Re-evaluated on every join, leave and telemetry sample.
+        """
         deadline = time.monotonic() + timeout_s
         with self._changed:
             while not predicate(dict(self._robots)):
