@@ -95,3 +95,9 @@ def test_zenoh_refusal_becomes_session_error() -> None:
     z = ZenohConfig(access_control={"enabled": "not-a-bool"})
     with pytest.raises(SessionError, match="access_control"):
         build_zenoh_config(z)
+
+
+def test_shipped_deploy_configs_load() -> None:
+    root = Path(__file__).resolve().parents[2] / "deploy"
+    cfg = config.load(AgentConfig, root / "kinematic.toml", environ={})
+    assert cfg.robot.type == "kinematic" and cfg.zenoh.mode == "router"
