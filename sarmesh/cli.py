@@ -18,13 +18,14 @@ from sarmesh.errors import SarmeshError
 
 log = logging.getLogger("sarmesh.cli")
 
-#: Packages that contribute subcommands through ``add_commands(sub)``; missing ones are skipped.
+#: (parent command, module): modules that contribute subcommands through ``add_commands(sub)``.
+#: ``""`` attaches at the top level, ``"sim"`` under ``sarmesh sim``. Missing modules are skipped.
 _EXTENSIONS = (
-    "sarmesh.vision.cli",
-    "sarmesh.agents.segway.cli",
-    "sarmesh.agents.drone.cli",
-    "sarmesh.ncc.cli",
-    "sarmesh.ncc.service_cli",
+    ("", "sarmesh.vision.cli"),
+    ("sim", "sarmesh.agents.segway.cli"),
+    ("sim", "sarmesh.agents.drone.cli"),
+    ("", "sarmesh.ncc.cli"),
+    ("", "sarmesh.ncc.service_cli"),
 )
 
 
@@ -238,14 +239,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_demo)
 
-    for name in _EXTENSIONS:
+    p = sub.add_parser("sim", help="hardware simulators that speak the real protocols")
+    sim_sub = p.add_subparsers(dest="sim_command", required=True)
+
+    parents = {"": sub, "sim": sim_sub}
+    for parent, name in _EXTENSIONS:
         try:
             module = importlib.import_module(name)
         except ImportError as exc:
             if exc.name != name:
                 raise
             continue
-        module.add_commands(sub)
+        module.add_commands(parents[parent])
     return parser
 
 

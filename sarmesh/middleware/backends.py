@@ -22,6 +22,9 @@ _BUILTIN: dict[str, dict[str, str]] = {
         "segway": "sarmesh.agents.segway.agent:SegwayAgent",
         "drone": "sarmesh.agents.drone.agent:DroneAgent",
     },
+    "segway": {
+        scheme: "sarmesh.agents.segway.link:SegwayLink" for scheme in ("socketcan", "socketcand", "virtual", "sim")
+    },
 }
 
 
