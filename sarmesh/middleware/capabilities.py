@@ -245,5 +245,12 @@ class EStop(CapabilityImpl):
         """Stop now (called from a Zenoh thread: the hook must only command, never wait)."""
         self._engage()
 
+    def release(self) -> None:
+        """The e-stop was released: the robot may accept new work (it stays halted until given some)."""
+        self._release()
+
     @abstractmethod
     def _engage(self) -> None: ...
+
+    def _release(self) -> None:
+        """Backend hook for release; the default keeps nothing latched below the runtime."""

@@ -183,6 +183,11 @@ class AgentRuntime:
             self.tasks.cancel_all(f"e-stop by {msg.issuer}")
         elif was:
             log.warning("e-stop released by %s", msg.issuer)
+            for cap in self._estop_caps:
+                try:
+                    cap.release()
+                except Exception:
+                    log.exception("e-stop release hook failed on %s", self.robot_id)
 
     def _halt(self) -> None:
         try:
