@@ -1,0 +1,164 @@
+"""Coverage planner against the lower bound: 50×50 maps with 17 % obstacles, 3 robots; timing; drop-out.
+
+Makespan = the slowest robot's time to walk its planned path, where a path is every cell visited in order
+(start cell, revisits and transit included) and time = cells ÷ rate, rate = speed × sweep ÷ cell² (cells/s).
+Lower bound = free reachable cells ÷ Σ rates (each cell visited once, perfectly balanced). On maps of
+single-cell obstacles ("cells") no walk can reach that bound: a second bound, walk_lb, adds the revisits
+forced by the map, (path pieces of a maximum 2-matching − robots) ÷ Σ rates.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import numpy as np
+from scipy import ndimage
+
+from sarmesh.ncc.coverage_planner import PlannerRobot, plan_coverage
+from sarmesh.ncc.mission import MissionDefinition, mission_from_grid
+from sarmesh.ncc.path_cover_walk import _two_matching
+
+SEEDS = range(5)
+
+
+def blocks(n: int, density: float, seed: int) -> np.ndarray:
+    c = np.random.default_rng(seed).random((n // 2, n // 2)) < density
+    return np.where(np.kron(c, np.ones((2, 2), dtype=bool)), 100, 0).astype(np.int8)
+
+
+def cells(n: int, density: float, seed: int) -> np.ndarray:
+    return np.where(np.random.default_rng(seed).random((n, n)) < density, 100, 0).astype(np.int8)
+
+
+def fleet(n: int, kind: str) -> list[PlannerRobot]:
+    if kind == "clustered":
+        starts, speeds = [(0, 0), (0, 1), (1, 0)], [1.0, 1.0, 1.0]
+    else:
+        starts = [(1, 1), (n - 2, n - 2), (1, n - 2)]
+        speeds = [3.0, 1.0, 1.0] if kind == "mixed" else [1.0, 1.0, 1.0]
+    return [PlannerRobot(f"r{i}", "ground", s, v, 1.0) for i, (s, v) in enumerate(zip(starts, speeds, strict=True))]
+
+
+def walk_lower_bound(mission: MissionDefinition, plan_reachable: np.ndarray, robots: int, rate_sum: float) -> float:
+    labels, n = ndimage.label(plan_reachable)
+    pieces = 0
+    for lab in range(1, n + 1):
+        region = labels == lab
+        links = _two_matching(region, -1)
+        edges = sum(len(v) for v in links) // 2
+        pieces += int(region.sum()) - edges
+    return (int(plan_reachable.sum()) + max(pieces - robots, 0)) / rate_sum
+
+
+def scenario_table() -> None:
+    print("makespan vs lower bound (5 seeds each; worst and mean ratio)")
+    print(f"{'map':<7} {'fleet':<10} {'mean':>7} {'worst':>7} {'walk_lb worst':>13} {'plan ms':>8}   target <= 1.02")
+    for mapname, maker in (("blocks", blocks), ("cells", cells)):
+        for kind in ("spread", "clustered", "mixed"):
+            ratios, walk_ratios, times = [], [], []
+            for seed in SEEDS:
+                mission = mission_from_grid("b", maker(50, 0.17, seed), 1.0)
+                robots = fleet(50, kind)
+                plan = plan_coverage(mission, robots)
+                ratios.append(plan.makespan_s / plan.lower_bound_s)
+                times.append(plan.planning_s * 1000)
+                if mapname == "cells":
+                    reach = plan.owner >= 0
+                    wl = walk_lower_bound(mission, reach, len(robots), sum(r.rate(1.0) for r in robots))
+                    walk_ratios.append(plan.makespan_s / wl)
+            wl_txt = f"{max(walk_ratios):>13.4f}" if walk_ratios else f"{'(= bound)':>13}"
+            print(
+                f"{mapname:<7} {kind:<10} {statistics.mean(ratios):>7.4f} {max(ratios):>7.4f} {wl_txt} "
+                f"{statistics.median(times):>8.1f}"
+            )
+
+
+def equal_share_baseline() -> None:
+    """Mixed fleet with shares ignoring speed (what a speed-blind splitter does), same map and walk."""
+    ours, blind = [], []
+    for seed in SEEDS:
+        mission = mission_from_grid("b", blocks(50, 0.17, seed), 1.0)
+        robots = fleet(50, "mixed")
+        plan = plan_coverage(mission, robots)
+        ours.append(plan.makespan_s / plan.lower_bound_s)
+        # Speed-blind: plan as if equal, then time each walk at the real speeds.
+        eq = plan_coverage(mission, [PlannerRobot(r.robot_id, r.platform, r.cell, 1.0, 1.0) for r in robots])
+        t = max(len(rp.path) / r.rate(1.0) for rp, r in zip(eq.robots, robots, strict=True))
+        blind.append(t / plan.lower_bound_s)
+    print(
+        f"mixed fleet (3x faster robot): speed-weighted shares {statistics.mean(ours):.4f} x bound, "
+        f"speed-blind equal shares {statistics.mean(blind):.4f} x bound (baseline, same run)"
+    )
+
+
+def timing() -> None:
+    for n, k in ((50, 3), (200, 8)):
+        ts = []
+        for seed in range(3):
+            mission = mission_from_grid("t", blocks(n, 0.17, seed), 1.0)
+            starts = [(int(v) for v in np.random.default_rng(seed + 100 * i).integers(0, n, 2)) for i in range(k)]
+            robots = [PlannerRobot(f"r{i}", "ground", tuple(s), 1.0, 1.0) for i, s in enumerate(starts)]  # type: ignore[arg-type]
+            t0 = time.perf_counter()
+            plan_coverage(mission, robots)
+            ts.append(time.perf_counter() - t0)
+        budget = 0.05 if n == 50 else 1.0
+        med = statistics.median(ts)
+        print(
+            f"planner time {n}x{n}, {k} robots: median {med * 1000:.0f} ms (max {max(ts) * 1000:.0f} ms), "
+            f"ratio to budget {budget * 1000:.0f} ms = {med / budget:.2f}"
+        )
+
+
+def dropout() -> None:
+    print("drop-out half-way (r1 lost): survivors' makespan for the rest vs new lower bound")
+    rows = []
+    for seed in SEEDS:
+        mission = mission_from_grid("b", blocks(50, 0.17, seed), 1.0)
+        robots = fleet(50, "spread")
+        plan = plan_coverage(mission, robots)
+        half = plan.makespan_s / 2.0
+        covered = np.zeros(mission.grid.shape, dtype=bool)
+        pos = {}
+        for rp in plan.robots:
+            steps = min(len(rp.path), max(1, int(half * rp.rate_cells_per_s)))
+            for c in rp.path[:steps]:
+                covered[c] = True
+            pos[rp.robot_id] = rp.path[steps - 1]
+        survivors = [
+            PlannerRobot(r.robot_id, r.platform, pos[r.robot_id], r.speed_mps, r.sweep_width_m)
+            for r in robots
+            if r.robot_id != "r1"
+        ]
+        t0 = time.perf_counter()
+        re = plan_coverage(mission, survivors, covered=covered)
+        dt = time.perf_counter() - t0
+        # Baseline 1: the whole orphan remainder goes to the survivor nearest to it, others keep their rest.
+        lost_rest = [c for c in plan.robot("r1").cells if not covered[c]]
+        keep = {rp.robot_id: sum(1 for c in rp.path[int(half * rp.rate_cells_per_s) :]) for rp in plan.robots}
+        orphan = max(keep["r0"], keep["r2"]) + len(lost_rest)
+        # Baseline 2: full re-plan that ignores what is covered.
+        full = plan_coverage(mission, survivors)
+        rows.append(
+            (re.makespan_s / re.lower_bound_s, dt, orphan / re.lower_bound_s, full.makespan_s / re.lower_bound_s)
+        )
+    print(
+        f"  ours: mean {statistics.mean(r[0] for r in rows):.4f}, worst {max(r[0] for r in rows):.4f} x new bound "
+        f"(target <= 1.05); re-plan median {statistics.median(r[1] for r in rows) * 1000:.0f} ms (budget 300 ms, "
+        f"ratio {statistics.median(r[1] for r in rows) / 0.3:.2f})"
+    )
+    print(
+        f"  baselines (same run): orphan area to one survivor {statistics.mean(r[2] for r in rows):.3f} x, "
+        f"full re-plan ignoring coverage {statistics.mean(r[3] for r in rows):.3f} x new bound"
+    )
+
+
+def main() -> None:
+    scenario_table()
+    equal_share_baseline()
+    timing()
+    dropout()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,422 @@
+"""Capability-weighted coverage planning: one connected region and one coverage walk per robot.
+
+Pipeline: platform masks → each robot's reachable piece of the map → cell classes by who can reach them →
+min-makespan shares (:mod:`coverage_shares`, ∝ speed × sweep width, capped by endurance) → additively
+weighted geodesic Voronoi tuned to the shares (:mod:`region_split`) → exact sizes by boundary moves
+(:mod:`region_balance`) → a coverage walk per region (:mod:`cover_walk`) → one round of share correction
+so that walk lengths (not just region sizes) balance.
+
+Units: cells and seconds. A robot's rate is ``speed_mps × sweep_width_m / cell_size_m²`` cells per second,
+its time is ``len(path) / rate`` (every visited cell, revisits and transit included). Re-planning after a
+loss or a join is the same call with the already covered cells passed in and the robots' current cells.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+from scipy import ndimage
+
+from sarmesh.errors import PlanningError
+from sarmesh.ncc.cover_walk import cover_walk
+from sarmesh.ncc.coverage_shares import round_targets, solve_shares
+from sarmesh.ncc.geodesic_distance import distances_from
+from sarmesh.ncc.grid_geometry import Cell, GridGeometry
+from sarmesh.ncc.mission import PLATFORMS, MissionDefinition, Platform
+from sarmesh.ncc.path_cover_walk import grid_neighbours, path_cover_walk
+from sarmesh.ncc.region_balance import balance_regions, is_simple
+from sarmesh.ncc.region_split import repair_connectivity, tune_voronoi
+
+_FOUR = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], dtype=bool)
+_SEED_SPACING = 3.0  # cells; closer seeds make the Voronoi offsets too coarse to balance
+
+
+@dataclass(frozen=True)
+class PlannerRobot:
+    """What the planner needs to know about one robot (from its descriptor's survey.area capability)."""
+
+    robot_id: str
+    platform: Platform
+    cell: Cell
+    speed_mps: float
+    sweep_width_m: float
+    endurance_s: float | None = None
+
+    def __post_init__(self) -> None:
+        if not self.robot_id:
+            raise PlanningError("robot id must not be empty")
+        if self.platform not in PLATFORMS:
+            raise PlanningError(f"robot {self.robot_id}: platform must be one of {PLATFORMS}, got {self.platform!r}")
+        for name in ("speed_mps", "sweep_width_m"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise PlanningError(f"robot {self.robot_id}: {name} must be a positive number, got {v!r}")
+        if self.endurance_s is not None and not (math.isfinite(self.endurance_s) and self.endurance_s > 0):
+            raise PlanningError(
+                f"robot {self.robot_id}: endurance_s must be positive or None, got {self.endurance_s!r}"
+            )
+
+    def rate(self, cell_size_m: float) -> float:
+        """Cells searched per second."""
+        return self.speed_mps * self.sweep_width_m / (cell_size_m * cell_size_m)
+
+    def cap(self, cell_size_m: float) -> float:
+        """Most cells one battery covers (inf without an endurance)."""
+        return math.inf if self.endurance_s is None else self.endurance_s * self.rate(cell_size_m)
+
+
+@dataclass(frozen=True)
+class RobotPlan:
+    """One robot's share: its region (cells to search), its walk, and the time that takes."""
+
+    robot_id: str
+    cells: tuple[Cell, ...]
+    path: tuple[Cell, ...]
+    target_cells: float
+    start: Cell
+    rate_cells_per_s: float
+
+    @property
+    def time_s(self) -> float:
+        """Seconds to walk ``path`` at the robot's rate (every visited cell counts)."""
+        return len(self.path) / self.rate_cells_per_s
+
+
+@dataclass(frozen=True, eq=False)
+class CoveragePlan:
+    """A whole split. ``owner`` is H × W: robot index in ``robots`` for cells to search, −1 elsewhere."""
+
+    grid: GridGeometry
+    robots: tuple[RobotPlan, ...]
+    owner: npt.NDArray[np.int32]
+    unreachable: tuple[Cell, ...]
+    left_over: tuple[Cell, ...]
+    lower_bound_s: float
+    planning_s: float
+    notes: tuple[str, ...] = field(default=())
+
+    @property
+    def makespan_s(self) -> float:
+        """Time of the slowest robot to finish its walk."""
+        return max((r.time_s for r in self.robots if r.path), default=0.0)
+
+    def robot(self, robot_id: str) -> RobotPlan:
+        """The plan of ``robot_id``; raises PlanningError for an unknown id."""
+        for r in self.robots:
+            if r.robot_id == robot_id:
+                return r
+        raise PlanningError(f"robot {robot_id!r} is not in this plan")
+
+
+def _snap(cell: Cell, mask: npt.NDArray[np.bool_], nearest: npt.NDArray[np.intp]) -> Cell:
+    h, w = mask.shape
+    r = min(max(cell[0], 0), h - 1)
+    c = min(max(cell[1], 0), w - 1)
+    return (int(nearest[0, r, c]), int(nearest[1, r, c]))
+
+
+def _spread_seeds(starts: Sequence[Cell], masks: Sequence[npt.NDArray[np.bool_]]) -> list[Cell]:
+    """Seeds for the Voronoi: each robot's cell, moved a few cells away where robots crowd together."""
+    seeds: list[Cell] = []
+    for s, mask in zip(starts, masks, strict=True):
+        if all(math.dist(s, q) >= _SEED_SPACING for q in seeds):
+            seeds.append(s)
+            continue
+        h, w = mask.shape
+        rad = 6
+        r0, r1 = max(0, s[0] - rad), min(h, s[0] + rad + 1)
+        c0, c1 = max(0, s[1] - rad), min(w, s[1] + rad + 1)
+        local = mask[r0:r1, c0:c1]
+        labels, _ = ndimage.label(local, structure=_FOUR)
+        same = labels == labels[s[0] - r0, s[1] - c0]
+        rr, cc = np.nonzero(same)
+        rr, cc = rr + r0, cc + c0
+        taken = {q for q in seeds}
+        best, best_key = s, (-1.0, 0.0)
+        for r, c in zip(rr.tolist(), cc.tolist(), strict=True):
+            if (r, c) in taken:
+                continue
+            gap = min((math.dist((r, c), q) for q in seeds), default=math.inf)
+            key = (min(gap, _SEED_SPACING), -math.dist((r, c), s))
+            if key > best_key:
+                best, best_key = (r, c), key
+        seeds.append(best)
+    return seeds
+
+
+def _spread_block_seeds(starts: Sequence[Cell], masks: Sequence[npt.NDArray[np.bool_]]) -> list[Cell]:
+    """Seeds spread on the 2×2-block grid, mapped back to a traversable cell of each chosen block."""
+    h, w = masks[0].shape
+    h2, w2 = (h + 1) // 2, (w + 1) // 2
+    coarse: list[npt.NDArray[np.bool_]] = []
+    for m in masks:
+        pad = np.zeros((h2 * 2, w2 * 2), dtype=bool)
+        pad[:h, :w] = m
+        coarse.append(np.asarray(pad.reshape(h2, 2, w2, 2).any(axis=(1, 3))))
+    cseeds = _spread_seeds([(s[0] // 2, s[1] // 2) for s in starts], coarse)
+    out = []
+    for (br, bc), s, m in zip(cseeds, starts, masks, strict=True):
+        if (s[0] // 2, s[1] // 2) == (br, bc):
+            out.append(s)
+            continue
+        cells = [(r, c) for r in (2 * br, 2 * br + 1) for c in (2 * bc, 2 * bc + 1) if r < h and c < w and m[r, c]]
+        out.append(min(cells, key=lambda rc: math.dist(rc, s)) if cells else s)
+    return out
+
+
+def _trim_to_caps(
+    owner: npt.NDArray[np.int32],
+    cover: npt.NDArray[np.bool_],
+    keys: npt.NDArray[np.float64],
+    caps: Sequence[int],
+    seeds: Sequence[Cell],
+) -> npt.NDArray[np.int32]:
+    """Drop each robot's farthest cells (keeping its territory connected) until it fits its cap."""
+    out = owner.copy()
+    for i, cap in enumerate(caps):
+        mine = (out == i) & cover
+        excess = int(mine.sum()) - cap
+        if excess <= 0:
+            continue
+        rr, cc = np.nonzero(mine)
+        order = np.argsort(-keys[i, rr, cc])
+        for _ in range(4):
+            for r, c in zip(rr[order].tolist(), cc[order].tolist(), strict=True):
+                if excess <= 0:
+                    break
+                if out[r, c] == i and (r, c) != seeds[i] and is_simple(out, r, c):
+                    out[r, c] = -3
+                    excess -= 1
+            if excess <= 0:
+                break
+    return out
+
+
+def _best_walk(
+    region: npt.NDArray[np.bool_], traversable: npt.NDArray[np.bool_], start: Cell, nbrs: list[tuple[int, ...]]
+) -> list[Cell]:
+    """The shorter of the path-cover walk (exact on STC-friendly maps) and the Warnsdorff walk (better on noise)."""
+    a = path_cover_walk(region, traversable, start, nbrs)
+    if len(a) <= 1.02 * int(region.sum()) + 2:
+        return a
+    b = cover_walk(region, traversable, start)
+    return a if len(a) <= len(b) else b
+
+
+def _block_aligned(cover: npt.NDArray[np.bool_], masks: Sequence[npt.NDArray[np.bool_]]) -> float:
+    """Fraction of cover cells lying in 2×2 blocks (even-aligned) that are wholly cover and wholly traversable."""
+    h, w = cover.shape
+    if h < 2 or w < 2:
+        return 0.0
+    h2, w2 = h // 2 * 2, w // 2 * 2
+    ok = cover[:h2, :w2].copy()
+    for m in masks:
+        ok &= m[:h2, :w2]
+    whole = ok.reshape(h2 // 2, 2, w2 // 2, 2).all(axis=(1, 3))
+    return float(whole.sum() * 4) / max(int(cover.sum()), 1)
+
+
+def _split_blocks(
+    cover: npt.NDArray[np.bool_],
+    robots: Sequence[PlannerRobot],
+    trav: dict[Platform, npt.NDArray[np.bool_]],
+    seeds: Sequence[Cell],
+    targets: Sequence[int],
+) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.float64], list[Cell]]:
+    """Voronoi + balance on the grid of 2×2 blocks, each weighted by its cover cells; also the final block seeds."""
+    h, w = cover.shape
+    h2, w2 = (h + 1) // 2, (w + 1) // 2
+
+    def pool(m: npt.NDArray[np.bool_]) -> npt.NDArray[np.float64]:
+        pad = np.zeros((h2 * 2, w2 * 2), dtype=np.float64)
+        pad[:h, :w] = m
+        return np.asarray(pad.reshape(h2, 2, w2, 2).sum(axis=(1, 3)))
+
+    weight = pool(cover)
+    ccover = weight > 0
+    k = len(robots)
+    cseeds = [(s[0] // 2, s[1] // 2) for s in seeds]
+    if len(set(cseeds)) < len(cseeds):
+        raise PlanningError("two robots share a 2x2 block seed")  # _spread_block_seeds prevents this
+    dist = np.full((k, h2, w2), np.inf)
+    for p, m in trav.items():
+        members = [i for i, r in enumerate(robots) if r.platform == p]
+        cm = pool(m) > 0
+        for i in members:
+            cm[cseeds[i]] = True
+        dist[members] = distances_from(cm, [cseeds[i] for i in members])
+    split = tune_voronoi(dist, ccover, targets, weights=weight)
+    owner = repair_connectivity(split.owner, dist, split.offsets, cseeds)
+    keys = dist + split.offsets[:, None, None]
+    owner = balance_regions(owner, ccover, keys, targets, cseeds, weights=weight)
+    return owner, split.offsets, cseeds
+
+
+def plan_coverage(
+    mission: MissionDefinition,
+    robots: Sequence[PlannerRobot],
+    covered: npt.NDArray[np.bool_] | None = None,
+    balance_paths: bool = True,
+) -> CoveragePlan:
+    """Split the not-yet-covered searchable cells among ``robots`` from their current cells.
+
+    Raises PlanningError when there is nothing to plan for: no robot, duplicate ids, or no robot able to
+    reach any cell to search. Cells no robot can reach are returned in ``unreachable``; cells beyond the
+    fleet's endurance in ``left_over``.
+    """
+    t0 = time.perf_counter()
+    if not robots:
+        raise PlanningError("no robot available to cover the area")
+    ids = [r.robot_id for r in robots]
+    if len(set(ids)) != len(ids):
+        raise PlanningError(f"duplicate robot ids in fleet: {sorted({i for i in ids if ids.count(i) > 1})}")
+    grid = mission.grid
+    done = np.zeros(grid.shape, dtype=bool) if covered is None else np.asarray(covered, dtype=bool)
+    if done.shape != grid.shape:
+        raise PlanningError(f"covered mask has shape {done.shape}, grid is {grid.shape}")
+    cover = mission.coverable() & ~done
+    if not cover.any():
+        raise PlanningError("nothing left to cover")
+    k = len(robots)
+    notes: list[str] = []
+    trav: dict[Platform, npt.NDArray[np.bool_]] = {}
+    labels: dict[Platform, npt.NDArray[np.int32]] = {}
+    nearest: dict[Platform, npt.NDArray[np.intp]] = {}
+    for p in {r.platform for r in robots}:
+        m = mission.traversable(p)
+        if not m.any():
+            raise PlanningError(f"no cell of the map is traversable for {p} robots")
+        trav[p] = m
+        labels[p] = ndimage.label(m, structure=_FOUR)[0].astype(np.int32)
+        nearest[p] = ndimage.distance_transform_edt(~m, return_distances=False, return_indices=True)
+    starts = [_snap(r.cell, trav[r.platform], nearest[r.platform]) for r in robots]
+    for r, s in zip(robots, starts, strict=True):
+        if s != r.cell:
+            notes.append(f"{r.robot_id}: start {r.cell} is not traversable; using nearest cell {s}")
+    elig = np.zeros((k, *grid.shape), dtype=bool)
+    for i, (r, s) in enumerate(zip(robots, starts, strict=True)):
+        lab = labels[r.platform]
+        elig[i] = cover & mission.coverable(r.platform) & (lab == lab[s])
+    reachable = elig.any(axis=0)
+    unreachable = cover & ~reachable
+    if not reachable.any():
+        raise PlanningError(
+            f"no robot can reach any of the {int(cover.sum())} cells to cover "
+            f"(fleet platforms: {sorted({r.platform for r in robots})})"
+        )
+    if unreachable.any():
+        notes.append(f"{int(unreachable.sum())} cells to cover are unreachable for this fleet")
+    cover = cover & reachable
+    cell_size = grid.cell_size_m
+    rates = [r.rate(cell_size) for r in robots]
+    caps = [r.cap(cell_size) for r in robots]
+    rows, inverse = np.unique(elig[:, cover].T, axis=0, return_inverse=True)
+    class_sizes = np.bincount(inverse.ravel(), minlength=len(rows)).tolist()
+    shares = solve_shares(class_sizes, rows.tolist(), rates, caps)
+    targets = round_targets(shares.targets)
+    n_cover = int(cover.sum())
+    trimming = sum(targets) < n_cover
+    if trimming:
+        notes.append(f"{n_cover - sum(targets)} cells exceed the fleet's endurance and are left over")
+        scale = n_cover / max(sum(shares.targets), 1e-9)
+        split_targets = round_targets([t * scale for t in shares.targets])
+    else:
+        split_targets = targets
+    masks = [trav[r.platform] for r in robots]
+    blocks = _block_aligned(cover, masks) >= 0.9
+    seeds = _spread_block_seeds(starts, masks) if blocks else _spread_seeds(starts, masks)
+    dist = np.full((k, *grid.shape), np.inf)
+    for p, mask in trav.items():
+        members = [i for i, r in enumerate(robots) if r.platform == p]
+        dist[members] = distances_from(mask, [seeds[i] for i in members])
+    if blocks:
+        # Split whole 2×2 blocks first so regions are unions of whole blocks: their walks can then be
+        # Hamiltonian (STC's property); the cell-level pass below only fixes the last few cells.
+        coarse_owner, coarse_offsets, cseeds = _split_blocks(cover, robots, trav, seeds, split_targets)
+        moved = [i for i, (s, b) in enumerate(zip(seeds, cseeds, strict=True)) if (s[0] // 2, s[1] // 2) != b]
+        for i in moved:
+            # Block balancing moved this seed; re-anchor it on a traversable cell of its new block.
+            br, bc = cseeds[i]
+            cand = [
+                (r, c)
+                for r in (2 * br, 2 * br + 1)
+                for c in (2 * bc, 2 * bc + 1)
+                if r < grid.height and c < grid.width and masks[i][r, c]
+            ]
+            if cand:
+                seeds[i] = cand[0]
+                dist[i] = distances_from(masks[i], [seeds[i]])[0]
+        owner = np.kron(coarse_owner, np.ones((2, 2), dtype=np.int32))[: grid.height, : grid.width]
+        owner = np.where(np.isfinite(dist).any(axis=0), owner, -1).astype(np.int32)
+        for i in range(k):
+            owner[(owner == i) & ~np.isfinite(dist[i])] = -1
+        offsets = 2.0 * coarse_offsets
+        notes.append("split on 2x2 blocks")
+    else:
+        split = tune_voronoi(dist, cover, split_targets)
+        owner, offsets = split.owner, split.offsets
+    owner = repair_connectivity(owner, dist, offsets, seeds)
+    keys = dist + offsets[:, None, None]
+    owner = balance_regions(owner, cover, keys, split_targets, seeds)
+    if trimming:
+        owner = _trim_to_caps(owner, cover, keys, targets, seeds)
+
+    nbrs = {p: grid_neighbours(m) for p, m in trav.items()}
+
+    def walks(own: npt.NDArray[np.int32]) -> list[list[Cell]]:
+        out = []
+        for i, r in enumerate(robots):
+            region = (own == i) & cover
+            out.append(
+                _best_walk(region, trav[r.platform], starts[i], nbrs[r.platform]) if region.any() else [starts[i]]
+            )
+        return out
+
+    paths = walks(owner)
+    if balance_paths and k > 1 and not trimming:
+        # Revisits and transit differ per region: shift targets so walk times, not sizes, balance.
+        extra = np.array([len(p) - int(((owner == i) & cover).sum()) for i, p in enumerate(paths)], dtype=float)
+        rate = np.asarray(rates)
+        share_of_extra = rate / rate.sum() * extra.sum()
+        base = np.asarray(split_targets, dtype=float)
+        corrected = np.clip(base + share_of_extra - extra, base * 0.99, base * 1.01)
+        new_targets = round_targets((corrected * (base.sum() / corrected.sum())).tolist())
+        if new_targets != list(split_targets):
+            owner2 = balance_regions(owner, cover, keys, new_targets, seeds)
+            paths2 = walks(owner2)
+            old = max(len(p) / rt for p, rt in zip(paths, rates, strict=True))
+            new = max(len(p) / rt for p, rt in zip(paths2, rates, strict=True))
+            if new < old:
+                owner, paths = owner2, paths2
+    owner_out = np.where(cover & (owner >= 0), owner, -1).astype(np.int32)
+    plans = []
+    for i, r in enumerate(robots):
+        rr, cc = np.nonzero(owner_out == i)
+        plans.append(
+            RobotPlan(
+                robot_id=r.robot_id,
+                cells=tuple(zip(rr.tolist(), cc.tolist(), strict=True)),
+                path=tuple(paths[i]),
+                target_cells=shares.targets[i],
+                start=starts[i],
+                rate_cells_per_s=rates[i],
+            )
+        )
+    left = cover & (owner_out < 0)
+    lr, lc = np.nonzero(left)
+    ur, uc = np.nonzero(unreachable)
+    return CoveragePlan(
+        grid=grid,
+        robots=tuple(plans),
+        owner=owner_out,
+        unreachable=tuple(zip(ur.tolist(), uc.tolist(), strict=True)),
+        left_over=tuple(zip(lr.tolist(), lc.tolist(), strict=True)),
+        lower_bound_s=shares.time_s,
+        planning_s=time.perf_counter() - t0,
+        notes=tuple(notes),
+    )

@@ -1,0 +1,195 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from sarmesh.errors import PlanningError
+from sarmesh.ncc.coverage_planner import CoveragePlan, PlannerRobot, plan_coverage
+from sarmesh.ncc.mission import MissionDefinition, mission_from_grid
+from tests.ncc import maps
+
+FOUR = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], dtype=bool)
+
+
+def check_plan(plan: CoveragePlan, mission: MissionDefinition, share_tol: float = 0.02) -> None:
+    """Every reachable cell exactly once, regions 4-connected, shares near targets, walks valid."""
+    cover = mission.coverable()
+    unreachable = np.zeros(cover.shape, dtype=bool)
+    for c in plan.unreachable:
+        unreachable[c] = True
+    assigned = plan.owner >= 0
+    # Exactly once: owner is one label per cell, so check coverage of the reachable set and nothing else.
+    assert not (assigned & ~cover).any(), "a non-searchable cell was assigned"
+    left = np.zeros(cover.shape, dtype=bool)
+    for c in plan.left_over:
+        left[c] = True
+    assert np.array_equal(assigned | unreachable | left, cover), "a searchable cell is neither assigned nor reported"
+    assert not (assigned & unreachable).any()
+    for i, rp in enumerate(plan.robots):
+        region = plan.owner == i
+        assert len(rp.cells) == int(region.sum())
+        if region.any():
+            _, n = ndimage.label(region, structure=FOUR)
+            assert n == 1, f"{rp.robot_id}: region in {n} pieces"
+        assert abs(len(rp.cells) - rp.target_cells) <= max(share_tol * rp.target_cells, 1.0), (
+            rp.robot_id,
+            len(rp.cells),
+            rp.target_cells,
+        )
+        trav = mission.traversable("ground")
+        assert rp.path[0] == rp.start
+        for a, b in zip(rp.path, rp.path[1:], strict=False):
+            assert abs(a[0] - b[0]) + abs(a[1] - b[1]) == 1, f"{rp.robot_id}: jump {a}->{b}"
+            assert trav[b]
+        assert set(rp.cells) <= set(rp.path), f"{rp.robot_id}: walk misses region cells"
+
+
+def ground(n: int, starts: list[tuple[int, int]], speeds: list[float] | None = None) -> list[PlannerRobot]:
+    speeds = speeds or [1.0] * len(starts)
+    return [PlannerRobot(f"r{i}", "ground", s, v, 1.0) for i, (s, v) in enumerate(zip(starts, speeds, strict=True))]
+
+
+SPREAD = [(1, 1), (28, 28), (1, 28)]
+CLUSTER = [(0, 0), (0, 1), (1, 0)]
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("kind", ["blocks", "salt"])
+@pytest.mark.parametrize("starts", [SPREAD, CLUSTER], ids=["spread", "clustered"])
+def test_random_maps(seed: int, kind: str, starts: list[tuple[int, int]]) -> None:
+    occ = maps.blocks(30, 0.17, seed) if kind == "blocks" else maps.salt(30, 0.17, seed)
+    mission = mission_from_grid("t", occ, 1.0)
+    check_plan(plan_coverage(mission, ground(30, starts)), mission)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_mixed_fleet_shares_follow_speed(seed: int) -> None:
+    mission = mission_from_grid("t", maps.blocks(30, 0.17, seed), 1.0)
+    plan = plan_coverage(mission, ground(30, SPREAD, [3.0, 1.0, 1.0]))
+    check_plan(plan, mission)
+    sizes = [len(r.cells) for r in plan.robots]
+    assert abs(sizes[0] / sum(sizes) - 0.6) < 0.02
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_maze(seed: int) -> None:
+    mission = mission_from_grid("t", maps.maze(31, seed), 1.0)
+    plan = plan_coverage(mission, ground(31, [(1, 1), (29, 29), (1, 29)]))
+    # Known weakness: in a perfect maze (a tree) boundary moves get stuck at junctions; shares land within
+    # ~20 % of target, not 2 %. Connectivity, exactly-once and valid walks still hold.
+    check_plan(plan, mission, share_tol=0.2)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_partly_blocked_blocks_are_kept(seed: int) -> None:
+    mission = mission_from_grid("t", maps.partly_blocked(30, seed), 1.0)
+    plan = plan_coverage(mission, ground(30, SPREAD))
+    check_plan(plan, mission)
+    assert not plan.unreachable and not plan.left_over  # nothing dropped, unlike DARP
+
+
+def test_disconnected_pieces_each_get_their_robots() -> None:
+    mission = mission_from_grid("t", maps.split_in_pieces(30), 1.0)
+    robots = ground(30, [(0, 0), (29, 3), (0, 15), (29, 25)])
+    plan = plan_coverage(mission, robots)
+    check_plan(plan, mission)
+    # Left piece (cols 0..9) has two robots, middle and right one each: shares follow what each can reach.
+    assert {len(r.cells) for r in plan.robots[:2]} == {150}
+    assert len(plan.robots[2].cells) == 30 * 9
+    assert len(plan.robots[3].cells) == 30 * 9
+
+
+def test_piece_without_robot_is_reported_unreachable() -> None:
+    mission = mission_from_grid("t", maps.split_in_pieces(30), 1.0)
+    plan = plan_coverage(mission, ground(30, [(0, 0), (29, 3)]))
+    check_plan(plan, mission)
+    assert len(plan.unreachable) == 2 * 30 * 9
+    assert any("unreachable" in n for n in plan.notes)
+
+
+def test_start_on_blocked_cell_snaps_to_nearest_free() -> None:
+    occ = np.zeros((20, 20), dtype=np.int8)
+    occ[0:3, 0:3] = 100
+    mission = mission_from_grid("t", occ, 1.0)
+    plan = plan_coverage(mission, ground(20, [(0, 0), (19, 19)]))
+    check_plan(plan, mission)
+    assert plan.robots[0].start in {(3, 0), (0, 3), (3, 3), (2, 3), (3, 2)}
+
+
+def test_platform_masks_rubble_goes_to_drone() -> None:
+    occ = maps.blocks(30, 0.1, 1)
+    rubble = np.zeros(occ.shape, dtype=bool)
+    rubble[10:20, 10:20] = True
+    mission = mission_from_grid("t", occ, 1.0, ground_blocked=rubble)
+    robots = [*ground(30, [(0, 0), (29, 29)]), PlannerRobot("uav", "air", (0, 29), 2.0, 1.0)]
+    plan = plan_coverage(mission, robots)
+    cover = mission.coverable()
+    assert np.all(plan.owner[rubble & cover] == 2), "ground robots must not get rubble cells"
+    assert np.array_equal(plan.owner >= 0, cover)
+
+
+def test_endurance_caps_leave_cells_over() -> None:
+    mission = mission_from_grid("t", np.zeros((20, 20), dtype=np.int8), 1.0)
+    robots = [
+        PlannerRobot("a", "ground", (0, 0), 1.0, 1.0, endurance_s=100.0),
+        PlannerRobot("b", "ground", (19, 19), 1.0, 1.0),
+    ]
+    plan = plan_coverage(mission, robots)
+    assert len(plan.robots[0].cells) <= 100
+    assert len(plan.robots[0].cells) + len(plan.robots[1].cells) == 400
+    robots = [PlannerRobot("a", "ground", (0, 0), 1.0, 1.0, endurance_s=100.0)]
+    plan = plan_coverage(mission, robots)
+    assert len(plan.robots[0].cells) == 100
+    assert len(plan.left_over) == 300
+    region = plan.owner == 0
+    assert ndimage.label(region, structure=FOUR)[1] == 1
+
+
+def test_replan_after_loss_splits_only_uncovered_area() -> None:
+    mission = mission_from_grid("t", maps.blocks(30, 0.17, 3), 1.0)
+    plan = plan_coverage(mission, ground(30, SPREAD))
+    covered = np.zeros(mission.grid.shape, dtype=bool)
+    positions = []
+    for rp in plan.robots:
+        half = rp.path[: len(rp.path) // 2]
+        for c in half:
+            covered[c] = True
+        positions.append(half[-1])
+    survivors = [PlannerRobot(f"r{i}", "ground", positions[i], 1.0, 1.0) for i in (0, 2)]
+    replan = plan_coverage(mission, survivors, covered=covered)
+    assert not (replan.owner[covered] >= 0).any(), "covered cells must not be re-assigned"
+    remaining = mission.coverable() & ~covered
+    assert not ((replan.owner >= 0) & ~remaining).any()
+    assert int((replan.owner >= 0).sum()) + len(replan.unreachable) == int(remaining.sum())
+    for i, rp in enumerate(replan.robots):
+        assert rp.path[0] == positions[(0, 2)[i]]
+        assert abs(len(rp.cells) - rp.target_cells) <= max(0.02 * rp.target_cells, 1.0)
+
+
+def test_join_gets_a_share_of_uncovered() -> None:
+    mission = mission_from_grid("t", maps.blocks(30, 0.17, 4), 1.0)
+    covered = np.zeros(mission.grid.shape, dtype=bool)
+    covered[:10] = True
+    robots = [*ground(30, [(10, 0), (10, 29)]), PlannerRobot("new", "ground", (29, 15), 1.0, 1.0)]
+    plan = plan_coverage(mission, robots, covered=covered)
+    remaining = int((mission.coverable() & ~covered).sum())
+    assert abs(len(plan.robot("new").cells) - remaining / 3) <= 0.02 * remaining / 3 + 1
+
+
+def test_bad_fleets_are_rejected() -> None:
+    mission = mission_from_grid("t", np.zeros((10, 10), dtype=np.int8), 1.0)
+    with pytest.raises(PlanningError, match="no robot"):
+        plan_coverage(mission, [])
+    with pytest.raises(PlanningError, match="duplicate"):
+        plan_coverage(mission, ground(10, [(0, 0), (9, 9)]) + ground(10, [(5, 5)]))
+    with pytest.raises(PlanningError, match="speed_mps"):
+        PlannerRobot("x", "ground", (0, 0), 0.0, 1.0)
+    with pytest.raises(PlanningError, match="platform"):
+        PlannerRobot("x", "boat", (0, 0), 1.0, 1.0)  # type: ignore[arg-type]
+    rubble = np.ones((10, 10), dtype=bool)
+    only_rubble = mission_from_grid("t", np.zeros((10, 10), dtype=np.int8), 1.0, ground_blocked=rubble)
+    with pytest.raises(PlanningError, match="traversable|reach"):
+        plan_coverage(only_rubble, ground(10, [(0, 0)]))
+    with pytest.raises(PlanningError, match="nothing left"):
+        plan_coverage(mission, ground(10, [(0, 0)]), covered=np.ones((10, 10), dtype=bool))
