@@ -7,6 +7,7 @@ validated on the way in, with errors that show the offending character.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 from sarmesh.errors import KeyGrammarError
 from sarmesh.schemas.base import ID_RE
@@ -145,8 +146,12 @@ class ParsedKey:
     layer: str | None = None
 
 
+@lru_cache(maxsize=4096)
 def parse(key: str) -> ParsedKey:
-    """Parse a concrete key back into its parts; raise :class:`KeyGrammarError` for anything else."""
+    """Parse a concrete key back into its parts; raise :class:`KeyGrammarError` for anything else.
+
+    Cached: subscribers parse the key of every sample, and a fleet uses a bounded set of keys.
+    """
     parts = str(key).split("/")
     if len(parts) < 3 or parts[0] != PREFIX:
         raise KeyGrammarError(f"key {key!r} is not under '{PREFIX}/<mission>/'")

@@ -201,7 +201,7 @@ class Registry:
         except (QueryTimeoutError, MiddlewareError) as exc:
             if attempt + 1 < self._max_attempts:
                 # Capped backoff on a thread of our own; the token may have outrun the queryable's route.
-                delay = min(0.05 * 2**attempt, 1.0)
+                delay = min(0.005 * 4**attempt, 1.0)
                 threading.Timer(delay, self._work.put, args=(("retry", robot_id, attempt + 1),)).start()
             else:
                 DROPS.drop("registry/descriptor", "unreachable", f"{robot_id}: {exc}")

@@ -168,27 +168,36 @@ class TaskServer:
             query = self._inbox.get()
             if query is None:
                 return
+            start: Callable[[], None] | None = None
             try:
-                self._handle(query)
+                start = self._handle(query)
             except Exception:
                 log.exception("task query handling failed")
-            finally:
-                del query  # dropping the Query finalizes the reply stream
+            # Dropping the Query finalizes the reply; only then spawn the task's threads, so the
+            # submitter is not kept waiting on thread start-up.
+            del query
+            if start is not None:
+                start()
 
-    def _handle(self, query: zenoh.Query) -> None:
+    def _handle(self, query: zenoh.Query) -> Callable[[], None] | None:
         payload = query.payload
         if payload is None:
             DROPS.drop(self._key, "empty", "task query without payload")
             query.reply_err(b"task query needs a TaskRequest or TaskCancel payload")
-            return
+            return None
         try:
             cmd = decode(TaskCommand, payload.to_bytes(), self._key)
         except DecodeError as exc:
             DROPS.drop(self._key, "decode", str(exc))
             query.reply_err(str(exc).encode())
-            return
-        ack = self._submit(cmd) if isinstance(cmd, TaskRequest) else self._cancel(cmd)
+            return None
+        start: Callable[[], None] | None = None
+        if isinstance(cmd, TaskRequest):
+            ack, start = self._submit(cmd)
+        else:
+            ack = self._cancel(cmd)
         query.reply(self._key, encode(ack))
+        return start
 
     def _ack(self, task_id: str, state: TaskState, reason: str = "", duplicate: bool = False) -> TaskAck:
         return TaskAck(
@@ -200,16 +209,17 @@ class TaskServer:
             duplicate=duplicate,
         )
 
-    def _submit(self, req: TaskRequest) -> TaskAck:
+    def _submit(self, req: TaskRequest) -> tuple[TaskAck, Callable[[], None] | None]:
+        """The ack for ``req`` and, when accepted, the call that starts it (made after replying)."""
         if req.robot_id != self.robot_id:
             DROPS.drop(self._key, "foreign", f"task {req.task_id} addressed to {req.robot_id}")
-            return self._ack(req.task_id, TaskState.REJECTED, f"task is addressed to {req.robot_id!r}")
+            return self._ack(req.task_id, TaskState.REJECTED, f"task is addressed to {req.robot_id!r}"), None
         with self._lock:
             known = self._records.get(req.task_id)
         if known is not None:
             if known.request.params != req.params:
-                return self._ack(req.task_id, TaskState.REJECTED, "task id already used with other parameters")
-            return self._ack(req.task_id, known.state, known.message, duplicate=True)
+                return self._ack(req.task_id, TaskState.REJECTED, "task id already used with other parameters"), None
+            return self._ack(req.task_id, known.state, known.message, duplicate=True), None
         kind = self._kinds.get(req.params.kind)
         record = _Record(req, kind)
         reason = self._reject_reason(req, kind)
@@ -219,11 +229,14 @@ class TaskServer:
             record.state, record.message = TaskState.REJECTED, reason
             self._remember(record)
             self._publish(record, TaskState.REJECTED, 0.0, reason)
-            return self._ack(req.task_id, TaskState.REJECTED, reason)
+            return self._ack(req.task_id, TaskState.REJECTED, reason), None
         assert kind is not None
+        record.state = TaskState.ACCEPTED
         self._remember(record)
-        self._start(record, kind)
-        return self._ack(req.task_id, TaskState.ACCEPTED)
+        with self._lock:
+            # Counted as running from now, so a second submit in the same group sees it busy.
+            self._running[req.task_id] = record
+        return self._ack(req.task_id, TaskState.ACCEPTED), lambda: self._start(record, kind)
 
     def _reject_reason(self, req: TaskRequest, kind: TaskKind | None) -> str | None:
         if self._closed:
@@ -265,9 +278,11 @@ class TaskServer:
 
     def _start(self, record: _Record, kind: TaskKind) -> None:
         ctx = TaskContext(self, record)
-        record.ctx = ctx
-        with self._lock:
-            self._running[record.request.task_id] = record
+        with record.lock:
+            record.ctx = ctx
+            stopped = record.stop_state is not None
+        if stopped:  # canceled between the reply and now: the handler sees it at once
+            ctx.cancelled.set()
         self._publish(record, TaskState.ACCEPTED, 0.0, "")
         thread = threading.Thread(
             target=self._run, args=(record, kind, ctx), name=f"task-{record.request.task_id}", daemon=True
@@ -306,8 +321,9 @@ class TaskServer:
             if record.state.terminal or record.stop_state is not None:
                 return
             record.stop_state, record.stop_reason = state, reason
-        if record.ctx is not None:
-            record.ctx.cancelled.set()
+            ctx = record.ctx
+        if ctx is not None:
+            ctx.cancelled.set()
         # A handler that ignores cancellation still gets exactly one terminal status, after the grace.
         grace = threading.Timer(self._grace, self._finish, args=(record, state, reason + " (handler unresponsive)"))
         grace.daemon = True
