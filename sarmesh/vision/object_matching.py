@@ -1,0 +1,96 @@
+"""Matching objects between the two images: shape (turning distance) gated by stereo geometry.
+
+A left object i and a right object j may match only if their centroids satisfy the epipolar
+constraint within ``epipolar_tol_px`` and triangulate in front of both cameras within the depth
+range. Among those, the assignment minimising the sum of turning distances (plus a small epipolar
+term) is chosen (Hungarian algorithm); pairs whose shapes differ by more than ``max_distance``
+are dropped.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from sarmesh.vision._types import F64Array
+from sarmesh.vision.calibration import StereoCalibration
+from sarmesh.vision.turning_function import TurningFunction, turning_distances
+
+
+@dataclass(frozen=True)
+class ObjectMatch:
+    """Left object ``left`` and right object ``right`` are the same; ``shift``/``offset`` align their patterns."""
+
+    left: int
+    right: int
+    distance: float
+    shift: float
+    offset: float
+
+
+def epipolar_distances(calib: StereoCalibration, uv_left: F64Array, uv_right: F64Array) -> F64Array:
+    """Distance (px) of every right point to the epipolar line of every left point: (n, m)."""
+    a = np.hstack([uv_left, np.ones((len(uv_left), 1))])
+    b = np.hstack([uv_right, np.ones((len(uv_right), 1))])
+    lines = a @ calib.F.T  # line in the right image for each left point
+    num = np.abs(lines @ b.T)
+    return np.asarray(num / np.hypot(lines[:, 0], lines[:, 1])[:, None], np.float64)
+
+
+def epipolar_distances_paired(calib: StereoCalibration, uv_left: F64Array, uv_right: F64Array) -> F64Array:
+    """Distance (px) of each right point to the epipolar line of its own left point: (n,)."""
+    if len(uv_left) == 0:
+        return np.zeros(0)
+    lines = np.hstack([uv_left, np.ones((len(uv_left), 1))]) @ calib.F.T
+    num = np.abs(lines[:, 0] * uv_right[:, 0] + lines[:, 1] * uv_right[:, 1] + lines[:, 2])
+    return np.asarray(num / np.hypot(lines[:, 0], lines[:, 1]), np.float64)
+
+
+def pair_depths(calib: StereoCalibration, uv_left: F64Array, uv_right: F64Array) -> F64Array:
+    """Left-camera depth (m) of every (left, right) point combination, (n, m); NaN if degenerate."""
+    from sarmesh.vision.triangulation import triangulate
+
+    n, m = len(uv_left), len(uv_right)
+    a = np.repeat(uv_left, m, axis=0)
+    b = np.tile(uv_right, (n, 1))
+    try:
+        X = triangulate(calib.left, calib.right, a, b)
+    except Exception:  # a degenerate combination poisons the batch: fall back to NaN for all
+        return np.full((n, m), np.nan)
+    return np.asarray(X[:, 2].reshape(n, m), np.float64)
+
+
+def match_objects(
+    calib: StereoCalibration,
+    left_patterns: Sequence[TurningFunction],
+    right_patterns: Sequence[TurningFunction],
+    left_centroids: F64Array,
+    right_centroids: F64Array,
+    *,
+    epipolar_tol_px: float = 4.0,
+    depth_range_m: tuple[float, float] = (0.2, 50.0),
+    max_distance: float = 0.6,
+) -> list[ObjectMatch]:
+    """The best one-to-one matching between left and right objects (see module doc)."""
+    n, m = len(left_patterns), len(right_patterns)
+    if n == 0 or m == 0:
+        return []
+    tm = turning_distances(left_patterns, right_patterns)
+    epi = epipolar_distances(calib, left_centroids, right_centroids)
+    depth = pair_depths(calib, left_centroids, right_centroids)
+    with np.errstate(invalid="ignore"):
+        feasible = (epi <= epipolar_tol_px) & (depth >= depth_range_m[0]) & (depth <= depth_range_m[1])
+    feasible &= tm.distance <= max_distance
+    if not feasible.any():
+        return []
+    cost = tm.distance + 0.05 * (epi / epipolar_tol_px) ** 2
+    big = 1e6
+    rows, cols = linear_sum_assignment(np.where(feasible, cost, big))
+    return [
+        ObjectMatch(int(i), int(j), float(tm.distance[i, j]), float(tm.shift[i, j]), float(tm.offset[i, j]))
+        for i, j in zip(rows.tolist(), cols.tolist(), strict=True)
+        if feasible[i, j]
+    ]

@@ -1,0 +1,179 @@
+"""Camera sources by URL (family ``camera`` in :mod:`sarmesh.middleware.backends`).
+
+* ``synthetic://scene?objects=6&seed=1&victims=2&frames=0`` - rendered stereo + thermal pairs of known
+  objects (slowly drifting), with the rig's calibration and the ground truth;
+* ``file:///dir?left=left_*.png&right=right_*.png`` - image sequences (sorted globs), or
+  ``file:///path/left.mp4?right=/path/right.mp4`` - two videos;
+* ``v4l2:///dev/video0?right=/dev/video1&width=640&height=480&fps=15&fourcc=MJPG`` - two USB cameras
+  through ``cv2.VideoCapture`` (MJPG keeps two 640x480 streams on one USB 2.0 bus).
+
+``read()`` returns the next :class:`StereoFrame`, or None at the end of the stream; a broken device is a
+:class:`~sarmesh.errors.LinkError`.
+"""
+
+from __future__ import annotations
+
+import glob
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Self
+
+import cv2
+
+from sarmesh.errors import ConfigError, LinkError
+from sarmesh.middleware.backends import BackendURL
+from sarmesh.schemas.geometry import Pose
+from sarmesh.vision._types import AnyArray
+from sarmesh.vision.calibration import StereoCalibration, stereo_from_parameters
+from sarmesh.vision.scene import SceneObject, random_scene, render
+
+
+@dataclass(frozen=True)
+class StereoFrame:
+    """One capture: left/right images, optional thermal pair, capture time (ms since epoch), and for
+    synthetic scenes the robot pose and the objects that were rendered."""
+
+    left: AnyArray
+    right: AnyArray
+    stamp_ms: int
+    thermal_left: AnyArray | None = None
+    thermal_right: AnyArray | None = None
+    pose: Pose | None = None
+    truth: tuple[SceneObject, ...] = ()
+
+
+def _int(url: BackendURL, key: str, default: int) -> int:
+    try:
+        return int(url.query.get(key, default))
+    except ValueError as exc:
+        raise ConfigError(f"{url.raw}: {key} must be an integer") from exc
+
+
+class _Source:
+    calibration: StereoCalibration | None = None
+
+    def read(self) -> StereoFrame | None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Release the device or files (idempotent)."""
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, et: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None) -> None:
+        self.close()
+
+
+class SyntheticSource(_Source):
+    """Rendered frames of a random scene; ``victims`` of the objects are at 35 deg C."""
+
+    def __init__(self, url: BackendURL) -> None:
+        self.calibration = stereo_from_parameters(554.0, 0.230, 640, 480)
+        n, seed = _int(url, "objects", 6), _int(url, "seed", 0)
+        self.frames = _int(url, "frames", 0)
+        victims = _int(url, "victims", 2)
+        objs = random_scene(n, seed=seed, camera=self.calibration.left, right=self.calibration.right)
+        self.objects = [replace(o, temperature_c=35.0 if k < victims else 20.0) for k, o in enumerate(objs)]
+        self.pose = Pose(x_m=float(url.query.get("x", 0.0)), y_m=float(url.query.get("y", 0.0)), z_m=0.0, yaw_rad=0.0)
+        self._i = 0
+
+    def read(self) -> StereoFrame | None:
+        if self.frames and self._i >= self.frames:
+            return None
+        drift = 0.002 * (self._i % 20)
+        objs = tuple(replace(o, centre_m=(o.centre_m[0] + drift, o.centre_m[1], o.centre_m[2])) for o in self.objects)
+        self._i += 1
+        calib = self.calibration
+        assert calib is not None
+        vl, vr = render(calib.left, objs), render(calib.right, objs)
+        return StereoFrame(vl.image, vr.image, int(time.time() * 1000), vl.thermal_c, vr.thermal_c, self.pose, objs)
+
+
+class FileSource(_Source):
+    """Image sequences (globs) or two videos."""
+
+    def __init__(self, url: BackendURL) -> None:
+        base = Path(url.path)
+        self._caps: list[Any] = []
+        self._pairs: list[tuple[str, str]] = []
+        if "right" in url.query and base.suffix.lower() in (".mp4", ".avi", ".mkv", ".mov"):
+            self._caps = [cv2.VideoCapture(str(base)), cv2.VideoCapture(url.query["right"])]
+            if not all(c.isOpened() for c in self._caps):
+                raise LinkError(f"cannot open videos {base} and {url.query['right']}")
+        else:
+            left = sorted(glob.glob(str(base / url.query.get("left", "left*.png"))))
+            right = sorted(glob.glob(str(base / url.query.get("right", "right*.png"))))
+            if not left or len(left) != len(right):
+                raise ConfigError(f"{url.raw}: found {len(left)} left and {len(right)} right images")
+            self._pairs = list(zip(left, right, strict=True))
+        self._i = 0
+
+    def read(self) -> StereoFrame | None:
+        stamp = int(time.time() * 1000)
+        if self._caps:
+            ok_a, va = self._caps[0].read()
+            ok_b, vb = self._caps[1].read()
+            return StereoFrame(va, vb, stamp) if ok_a and ok_b else None
+        if self._i >= len(self._pairs):
+            return None
+        pa, pb = self._pairs[self._i]
+        self._i += 1
+        # A file that fails to decode gives None images; the worker counts it as a bad frame.
+        a: Any = cv2.imread(pa, cv2.IMREAD_UNCHANGED)
+        b: Any = cv2.imread(pb, cv2.IMREAD_UNCHANGED)
+        return StereoFrame(a, b, stamp)
+
+    def close(self) -> None:
+        for c in self._caps:
+            c.release()
+        self._caps = []
+
+
+class V4L2Source(_Source):
+    """Two V4L2 cameras."""
+
+    def __init__(self, url: BackendURL) -> None:
+        devices = [url.path, url.query.get("right", "")]
+        if not devices[1]:
+            raise ConfigError(f"{url.raw}: a stereo pair needs ?right=/dev/videoN")
+        w, h, fps = _int(url, "width", 640), _int(url, "height", 480), _int(url, "fps", 15)
+        self._caps = []
+        for dev in devices:
+            cap = cv2.VideoCapture(dev, cv2.CAP_V4L2)
+            if not cap.isOpened():
+                self.close()
+                raise LinkError(f"cannot open camera {dev}")
+            fourcc = url.query.get("fourcc", "MJPG")
+            cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter.fourcc(*fourcc[:4].ljust(4)))
+            cap.set(cv2.CAP_PROP_FRAME_WIDTH, w)
+            cap.set(cv2.CAP_PROP_FRAME_HEIGHT, h)
+            cap.set(cv2.CAP_PROP_FPS, fps)
+            self._caps.append(cap)
+
+    def read(self) -> StereoFrame | None:
+        # grab both first, then decode: keeps the two exposures as close in time as V4L2 allows.
+        if not all(c.grab() for c in self._caps):
+            raise LinkError("camera stopped delivering frames")
+        stamp = int(time.time() * 1000)
+        frames = [c.retrieve()[1] for c in self._caps]
+        return StereoFrame(frames[0], frames[1], stamp)
+
+    def close(self) -> None:
+        for c in self._caps:
+            c.release()
+        self._caps = []
+
+
+def open_source(url: str) -> _Source:
+    """Open the camera source for ``url`` through the backend registry."""
+    from sarmesh.middleware import backends
+
+    cls, parsed = backends.load("camera", url)
+    source: _Source = cls(parsed)
+    return source
+
+
+__all__ = ["FileSource", "StereoFrame", "SyntheticSource", "V4L2Source", "open_source"]

@@ -1,0 +1,255 @@
+"""The curvature-evolution pattern κ(λ) of a polygon (Arkin et al.'s turning function) and its distance.
+
+κ(λ) is the cumulative turning (exterior) angle against normalised arc length λ ∈ [0, 1): 0 along
+the first edge, stepping by each vertex's turn, reaching 2π at the end of a simple closed curve. It is
+invariant to translation, rotation and scale by construction. Its periodic part p(λ) = κ(λ) − 2πλ
+repeats with period 1, which turns a change of start point into a cyclic shift of p plus a constant.
+
+**Distance (method).** The paper's d = ∫(κ₁ − κ₂)² dλ, minimised over the start shift t and a constant
+offset c (Arkin's rotation term), on p sampled as exact bin averages over ``n_samples`` bins:
+
+    D(t) = min_c ∫ (p₁(λ + t) − p₂(λ) − c)² dλ = E[p₁²] + E[p₂²] − 2·corr(t) − (E[p₁] − E[p₂])²
+
+with the circular cross-correlation corr(t) for every bin shift from one FFT; the best shift is refined
+below a bin by a parabola through the three lowest values. Cost O(N log N) per pair, and all pairs of
+two object sets are scored in one batched FFT.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from sarmesh.errors import VisionError
+from sarmesh.vision._types import F64Array
+
+TWO_PI = 2.0 * np.pi
+N_SAMPLES = 128
+
+
+@dataclass(frozen=True)
+class TurningFunction:
+    """Vertices of the pattern (λᵢ, κᵢ) and the sampled periodic part ``samples`` (length N).
+
+    ``lam[i]`` is the normalised arc length at vertex i (``lam[0] = 0``); ``kappa[i]`` the cumulative
+    turn just after vertex i, counting vertex 0's turn last (so ``kappa[0] = 0`` and the curve closes
+    at 2π). ``perimeter`` is in the polygon's units (px).
+    """
+
+    lam: F64Array
+    kappa: F64Array
+    samples: F64Array
+    perimeter: float
+    vertex_ids: npt.NDArray[np.int64]
+
+
+def turning_function(vertices: F64Array, n_samples: int = N_SAMPLES) -> TurningFunction:
+    """The pattern of a closed polygon given by its vertices (V, 2), V >= 3, any orientation.
+
+    Orientation is normalised so the total turn is +2π (either traversal gives the same pattern for a
+    mirror-free pair of views). Raises :class:`VisionError` for degenerate polygons.
+    """
+    v = np.asarray(vertices, np.float64).reshape(-1, 2)
+    if len(v) < 3 or not np.isfinite(v).all():
+        raise VisionError(f"a turning function needs >= 3 finite vertices, got {len(v)}")
+    edges = np.roll(v, -1, axis=0) - v
+    length = np.hypot(edges[:, 0], edges[:, 1])
+    keep = length > 1e-9
+    if keep.sum() < 3:
+        raise VisionError("polygon is degenerate (fewer than 3 non-zero edges)")
+    ids = np.nonzero(keep)[0].astype(np.int64)
+    if not keep.all():
+        v = v[keep]
+        edges = np.roll(v, -1, axis=0) - v
+        length = np.hypot(edges[:, 0], edges[:, 1])
+    heading = np.arctan2(edges[:, 1], edges[:, 0])
+    # turn[i]: change of heading at vertex i (from edge i-1 to edge i), wrapped to (-π, π].
+    turn = np.angle(np.exp(1j * (heading - np.roll(heading, 1))))
+    total = turn.sum()
+    if abs(abs(total) - TWO_PI) > 1e-6:
+        raise VisionError(f"polygon is not simple (total turn {total:.3f} rad)")
+    if total < 0:
+        turn = -turn
+    perimeter = float(length.sum())
+    lam = np.concatenate([[0.0], np.cumsum(length[:-1])]) / perimeter
+    kappa = np.concatenate([[0.0], np.cumsum(turn[1:])])
+    return TurningFunction(lam, kappa, _bin_average(lam, kappa, n_samples), perimeter, ids)
+
+
+def _bin_average(lam: F64Array, kappa: F64Array, n: int) -> F64Array:
+    """Exact bin averages of the periodic part κ(λ) − 2πλ over n equal bins of [0, 1)."""
+    knots = np.concatenate([lam, [1.0]])
+    integral = np.concatenate([[0.0], np.cumsum(kappa * np.diff(knots))])
+    edges = np.linspace(0.0, 1.0, n + 1)
+    at_edges = np.interp(edges, knots, integral)
+    centres = (np.arange(n) + 0.5) / n
+    return np.asarray(np.diff(at_edges) * n - TWO_PI * centres, np.float64)
+
+
+@dataclass(frozen=True)
+class TurningMatch:
+    """Distances (n, m) between two pattern sets, with the start ``shift`` (fraction of perimeter) and
+    the turn ``offset`` (rad) that realise each: p_a(λ + shift) ≈ p_b(λ) + offset."""
+
+    distance: F64Array
+    shift: F64Array
+    offset: F64Array
+
+
+def _stack(patterns: Sequence[TurningFunction] | F64Array) -> F64Array:
+    if isinstance(patterns, np.ndarray):
+        return np.atleast_2d(patterns)
+    if not patterns:
+        return np.zeros((0, N_SAMPLES))
+    return np.stack([p.samples for p in patterns])
+
+
+def turning_distances(a: Sequence[TurningFunction] | F64Array, b: Sequence[TurningFunction] | F64Array) -> TurningMatch:
+    """Minimised distance between every pattern of ``a`` and every pattern of ``b`` (one batched FFT)."""
+    A, B = _stack(a), _stack(b)
+    if A.shape[1] != B.shape[1]:
+        raise VisionError(f"patterns sampled differently: {A.shape[1]} vs {B.shape[1]} bins")
+    n = A.shape[1]
+    if len(A) == 0 or len(B) == 0:
+        empty = np.zeros((len(A), len(B)))
+        return TurningMatch(empty, empty.copy(), empty.copy())
+    fa, fb = np.fft.rfft(A, axis=1), np.fft.rfft(B, axis=1)
+    corr = np.fft.irfft(fa[:, None, :] * np.conj(fb[None, :, :]), n=n, axis=2) / n  # corr[i, j, s]
+    ma, mb = A.mean(1), B.mean(1)
+    base = (A**2).mean(1)[:, None] + (B**2).mean(1)[None, :] - (ma[:, None] - mb[None, :]) ** 2
+    d = base[:, :, None] - 2.0 * corr
+    s = d.argmin(axis=2)
+    ii, jj = np.indices(s.shape)
+    d0 = d[ii, jj, s]
+    dm, dp = d[ii, jj, (s - 1) % n], d[ii, jj, (s + 1) % n]
+    curv = dm - 2 * d0 + dp
+    frac = np.where(curv > 1e-12, 0.5 * (dm - dp) / np.where(curv > 1e-12, curv, 1.0), 0.0)
+    frac = np.clip(frac, -0.5, 0.5)
+    dist = np.maximum(d0 - 0.25 * (dm - dp) * frac, 0.0)
+    shift = ((s + frac) / n) % 1.0
+    shift = np.where(shift >= 1.0, 0.0, shift)
+    return TurningMatch(dist, shift, ma[:, None] - mb[None, :])
+
+
+def turning_distance(a: TurningFunction, b: TurningFunction) -> float:
+    """Minimised distance between two patterns (rad², 0 for similar shapes)."""
+    return float(turning_distances([a], [b]).distance[0, 0])
+
+
+def turning_functions(polygons: Sequence[F64Array], n_samples: int = N_SAMPLES) -> list[TurningFunction | None]:
+    """:func:`turning_function` for many polygons in one vectorised pass; None where a polygon is unusable."""
+    if not polygons:
+        return []
+    polys = [np.asarray(p, np.float64).reshape(-1, 2) for p in polygons]
+    counts = np.array([len(p) for p in polys], np.int64)
+    out: list[TurningFunction | None] = [None] * len(polys)
+    ok_poly = counts >= 3
+    V = np.concatenate(polys)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    owner = np.repeat(np.arange(len(polys)), counts)
+    local = np.arange(len(V)) - starts[owner]
+    nxt = starts[owner] + (local + 1) % np.maximum(counts[owner], 1)
+    prv = starts[owner] + (local - 1) % np.maximum(counts[owner], 1)
+    edges = V[nxt] - V
+    length = np.hypot(edges[:, 0], edges[:, 1])
+    degenerate = np.zeros(len(polys), bool)
+    np.logical_or.at(degenerate, owner, ~(length > 1e-9) | ~np.isfinite(length))
+    heading = np.arctan2(edges[:, 1], edges[:, 0])
+    turn = (heading - heading[prv] + np.pi) % TWO_PI - np.pi
+    total = np.add.reduceat(turn, starts)
+    simple = np.abs(np.abs(total) - TWO_PI) < 1e-6
+    turn *= np.sign(total)[owner]
+    perimeter = np.add.reduceat(length, starts)
+    cum = np.cumsum(length) - length  # arc length before each vertex, global
+    lam = (cum - cum[starts][owner]) / np.where(perimeter > 0, perimeter, 1.0)[owner]
+    t0 = turn.copy()
+    t0[starts] = 0.0
+    ck = np.cumsum(t0)
+    kappa = ck - ck[starts][owner]
+    # Bin averages for all polygons at once: polygon k lives on [k, k+1) of one global axis, and the
+    # integral of κ keeps running across polygons so the knots stay continuous.
+    p = len(polys)
+    knot_x = np.empty(len(V) + p)
+    knot_k = np.empty(len(V) + p)
+    pos = np.arange(len(V)) + owner
+    knot_x[pos] = owner + lam
+    knot_k[pos] = kappa
+    ends = np.cumsum(counts) + np.arange(p)
+    knot_x[ends] = np.arange(p) + 1.0
+    knot_k[ends] = 0.0
+    widths = np.diff(knot_x, append=float(p))
+    integral = np.concatenate([[0.0], np.cumsum(knot_k * widths)])[:-1]
+    grid = (np.arange(p)[:, None] + np.linspace(0.0, 1.0, n_samples + 1)[None, :]).reshape(-1)
+    at = np.interp(grid, knot_x, integral).reshape(p, n_samples + 1)
+    centres = (np.arange(n_samples) + 0.5) / n_samples
+    samples = np.diff(at, axis=1) * n_samples - TWO_PI * centres[None, :]
+    good = ok_poly & ~degenerate & simple
+    for k in range(p):
+        if good[k]:
+            s, e = int(starts[k]), int(starts[k] + counts[k])
+            out[k] = TurningFunction(
+                lam[s:e], kappa[s:e], samples[k], float(perimeter[k]), np.arange(counts[k], dtype=np.int64)
+            )
+        elif ok_poly[k]:
+            try:
+                out[k] = turning_function(polys[k], n_samples)
+            except VisionError:
+                out[k] = None
+    return out
+
+
+def shift_candidates(
+    a: TurningFunction, b: TurningFunction, *, slack: float = 0.05, max_candidates: int = 8
+) -> list[tuple[float, float, float]]:
+    """Local minima ``(distance, shift, offset)`` of D(t) within ``slack`` (+ 50 %) of the best, best first.
+
+    A shape with rotational symmetry (square, hexagon, star) has several equally good start shifts;
+    only geometry (the epipolar constraint) can tell which one is right, so the caller gets them all.
+    """
+    n = len(a.samples)
+    fa, fb = np.fft.rfft(a.samples), np.fft.rfft(b.samples)
+    corr = np.fft.irfft(fa * np.conj(fb), n=n) / n
+    ma, mb = a.samples.mean(), b.samples.mean()
+    d = (a.samples**2).mean() + (b.samples**2).mean() - (ma - mb) ** 2 - 2.0 * corr
+    left, right = np.roll(d, 1), np.roll(d, -1)
+    minima = np.nonzero((d <= left) & (d < right))[0]
+    if len(minima) == 0:
+        minima = np.array([int(d.argmin())])
+    best = float(d[minima].min())
+    minima = minima[d[minima] <= best + slack + 0.5 * best]
+    minima = minima[np.argsort(d[minima])][:max_candidates]
+    out = []
+    for s in minima.tolist():
+        dm, d0, dp = d[(s - 1) % n], d[s], d[(s + 1) % n]
+        curv = dm - 2 * d0 + dp
+        frac = float(np.clip(0.5 * (dm - dp) / curv, -0.5, 0.5)) if curv > 1e-12 else 0.0
+        out.append((max(float(d0 - 0.25 * (dm - dp) * frac), 0.0), ((s + frac) / n) % 1.0, float(ma - mb)))
+    return out
+
+
+def shift_candidates_many(
+    a: Sequence[TurningFunction], b: Sequence[TurningFunction], *, slack: float = 0.05, max_candidates: int = 8
+) -> tuple[npt.NDArray[np.int64], F64Array, F64Array]:
+    """:func:`shift_candidates` for pattern pairs (a[k], b[k]) at once: (pair index, shift, offset) arrays."""
+    A, B = _stack(a), _stack(b)
+    n = A.shape[1]
+    corr = np.fft.irfft(np.fft.rfft(A, axis=1) * np.conj(np.fft.rfft(B, axis=1)), n=n, axis=1) / n
+    ma, mb = A.mean(1), B.mean(1)
+    d = ((A**2).mean(1) + (B**2).mean(1) - (ma - mb) ** 2)[:, None] - 2.0 * corr
+    left, right = np.roll(d, 1, axis=1), np.roll(d, -1, axis=1)
+    is_min = (d <= left) & (d < right)
+    best = np.where(is_min, d, np.inf).min(axis=1)
+    is_min &= d <= (best + slack + 0.5 * best)[:, None]
+    # Keep each pair's global minimum even on a perfectly flat curve.
+    is_min[np.arange(len(d)), d.argmin(axis=1)] = True
+    rank = np.argsort(np.argsort(np.where(is_min, d, np.inf), axis=1), axis=1)
+    is_min &= rank < max_candidates
+    k, s = np.nonzero(is_min)
+    dm, d0, dp = d[k, (s - 1) % n], d[k, s], d[k, (s + 1) % n]
+    curv = dm - 2 * d0 + dp
+    frac = np.clip(np.where(curv > 1e-12, 0.5 * (dm - dp) / np.where(curv > 1e-12, curv, 1.0), 0.0), -0.5, 0.5)
+    shift = ((s + frac) / n) % 1.0
+    return k.astype(np.int64), np.where(shift >= 1.0, 0.0, shift), (ma - mb)[k]

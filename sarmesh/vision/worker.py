@@ -1,0 +1,278 @@
+"""The vision worker: camera source → stereo pipeline and detectors → Detection3D → sink.
+
+One frame at a time on a named thread. Every frame is validated; a frame that cannot be used (empty,
+wrong size, NaN, mismatched pair, a decoder failure) is counted under its reason and logged, and the
+worker goes on - it never dies on bad input. Points are turned into the mission frame with the
+robot's latest pose (``pose_provider``, fed from telemetry) and the camera mount; with no pose yet,
+detections go out in the camera frame rather than with a made-up position.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import uuid
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from sarmesh.errors import ConfigError, LinkError, VisionError
+from sarmesh.schemas.detections import Detection3D
+from sarmesh.schemas.geometry import Pose
+from sarmesh.vision.binarization import GlobalThreshold
+from sarmesh.vision.calibration import StereoCalibration, load_calibration
+from sarmesh.vision.detection import CameraDetection, DetectionSink, locate_stereo, to_detection3d
+from sarmesh.vision.image_checks import check_pair
+from sarmesh.vision.mission_frame import CameraMount, camera_to_mission
+from sarmesh.vision.sources import StereoFrame, _Source, open_source
+from sarmesh.vision.stereo_pipeline import StereoConfig, StereoPipeline
+
+log = logging.getLogger("sarmesh.vision.worker")
+
+DETECTORS = ("shape", "thermal", "marker", "people")
+
+
+@dataclass(frozen=True)
+class MarkerConfig:
+    """A colour range (BGR) and optional template shape for the marker detector."""
+
+    low: tuple[int, int, int]
+    high: tuple[int, int, int]
+    shape: str | None = None
+    kind: Literal["victim", "obstacle"] = "victim"
+
+
+@dataclass(frozen=True)
+class WorkerConfig:
+    """What the ``[vision]`` section of a config file says (see :func:`config_from_dict`)."""
+
+    robot_id: str
+    source: str
+    calibration: str | None = None
+    detectors: tuple[str, ...] = ("shape", "thermal")
+    frame: Literal["mission", "camera"] = "mission"
+    mount: CameraMount = field(default_factory=CameraMount)
+    threshold: int = 128
+    invert: bool = True
+    marker: MarkerConfig | None = None
+    people_every: int = 10
+    max_frames: int = 0
+    eps_px: float = 4.0
+    min_area_px: float = 60.0
+
+
+def config_from_dict(doc: dict[str, object]) -> WorkerConfig:
+    """Validate a ``[vision]`` table; unknown keys and bad values raise :class:`ConfigError`."""
+    known = set(WorkerConfig.__dataclass_fields__)
+    unknown = set(doc) - known
+    if unknown:
+        raise ConfigError(f"[vision]: unknown keys {sorted(unknown)}")
+    for key in ("robot_id", "source"):
+        if not isinstance(doc.get(key), str) or not doc.get(key):
+            raise ConfigError(f"[vision]: {key} is required (a string)")
+    kw: dict[str, object] = dict(doc)
+    try:
+        if "mount" in kw:
+            kw["mount"] = CameraMount(**kw["mount"])  # type: ignore[arg-type]
+        if "marker" in kw:
+            m = dict(kw["marker"])  # type: ignore[call-overload]
+            kw["marker"] = MarkerConfig(tuple(m.pop("low")), tuple(m.pop("high")), **m)
+        if "detectors" in kw:
+            kw["detectors"] = tuple(kw["detectors"])  # type: ignore[arg-type]
+        cfg = WorkerConfig(**kw)  # type: ignore[arg-type]
+    except (TypeError, KeyError, ValueError) as exc:
+        raise ConfigError(f"[vision]: {exc}") from exc
+    bad = [d for d in cfg.detectors if d not in DETECTORS]
+    if bad:
+        raise ConfigError(f"[vision]: unknown detectors {bad} (choose from {DETECTORS})")
+    if "marker" in cfg.detectors and cfg.marker is None:
+        raise ConfigError("[vision]: the marker detector needs a [vision.marker] table")
+    if cfg.frame not in ("mission", "camera"):
+        raise ConfigError(f"[vision]: frame must be 'mission' or 'camera', got {cfg.frame!r}")
+    return cfg
+
+
+class VisionWorker:
+    """Runs the pipeline and detectors on every frame of ``source`` and hands Detection3D to ``sink``."""
+
+    def __init__(
+        self,
+        config: WorkerConfig,
+        sink: DetectionSink,
+        *,
+        pose_provider: Callable[[], Pose | None] | None = None,
+        source: _Source | None = None,
+    ) -> None:
+        self.config = config
+        self.sink = sink
+        self.pose_provider = pose_provider
+        self.source = source if source is not None else open_source(config.source)
+        calib = load_calibration(config.calibration) if config.calibration else self.source.calibration
+        if calib is None:
+            raise ConfigError(f"[vision]: source {config.source!r} needs a calibration file")
+        self.calib: StereoCalibration = calib
+        self.pipeline = StereoPipeline(
+            calib, GlobalThreshold(config.threshold, invert=config.invert),
+            StereoConfig(eps_px=config.eps_px, min_area_px=config.min_area_px),
+        )  # fmt: skip
+        self._detectors = self._make_detectors()
+        self.counts: Counter[str] = Counter()
+        self._seq = 0
+        self._boot = uuid.uuid4().hex[:8]
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._closed = False
+
+    def _make_detectors(self) -> dict[str, Callable[..., list]]:  # type: ignore[type-arg]
+        out: dict[str, Callable[..., list]] = {}  # type: ignore[type-arg]
+        if "thermal" in self.config.detectors:
+            from sarmesh.vision.detectors.thermal import ThermalDetector
+
+            out["thermal"] = ThermalDetector()
+        if "marker" in self.config.detectors and self.config.marker is not None:
+            from sarmesh.vision.detectors.marker import MarkerDetector
+
+            m = self.config.marker
+            out["marker"] = MarkerDetector(m.low, m.high, m.shape, m.kind)
+        if "people" in self.config.detectors:
+            from sarmesh.vision.detectors.people import PeopleDetector
+
+            out["people"] = PeopleDetector()
+        return out
+
+    # -- one frame ---------------------------------------------------------------------------
+
+    def locate(self, frame: StereoFrame) -> list[CameraDetection]:
+        """Camera-frame detections of one frame (raises :class:`VisionError` for unusable frames)."""
+        left, right = check_pair(frame.left, frame.right, channels=(1, 3))
+        found: list[CameraDetection] = []
+        if "shape" in self.config.detectors:
+            res = self.pipeline.process(left, right)
+            for o in res.objects:
+                bx, by, bw, bh = (int(v) for v in res.left.boxes[o.left])
+                box = (bx, by, bw, bh)
+                found.append(
+                    CameraDetection(
+                        "object",
+                        "obstacle",
+                        float(np.exp(-o.shape_distance / 0.1)),
+                        o.centroid_m,
+                        o.centroid_cov_m2,
+                        "camera.stereo",
+                        box,
+                    )
+                )
+        if "thermal" in self._detectors and frame.thermal_left is not None and frame.thermal_right is not None:
+            t = self._detectors["thermal"]
+            found += locate_stereo(self.calib, t(frame.thermal_left), t(frame.thermal_right), sensor="camera.thermal")
+        if "marker" in self._detectors:
+            m = self._detectors["marker"]
+            found += locate_stereo(self.calib, m(left), m(right))
+        if "people" in self._detectors and self.counts["frames"] % max(1, self.config.people_every) == 0:
+            p = self._detectors["people"]
+            found += locate_stereo(self.calib, p(left), p(right))
+        return found
+
+    def step(self) -> list[Detection3D] | None:
+        """Process the next frame; the detections it produced (also sent to the sink), None at end of stream."""
+        try:
+            frame = self.source.read()
+        except LinkError as exc:
+            self.counts["link_error"] += 1
+            log.warning("camera source failed: %s", exc)
+            raise
+        if frame is None:
+            return None
+        self.counts["frames"] += 1
+        try:
+            found = self.locate(frame)
+        except VisionError as exc:
+            self.counts["frames_bad"] += 1
+            log.warning("frame %d rejected: %s", self.counts["frames"], exc)
+            return []
+        pose = self.pose_provider() if self.pose_provider is not None else frame.pose
+        out = []
+        for det in found:
+            msg = self._message(det, frame.stamp_ms, pose)
+            if msg is None:
+                continue
+            try:
+                self.sink(msg)
+            except Exception:  # a sink failure must not stop the camera loop; it is counted and logged
+                self.counts["sink_error"] += 1
+                log.exception("detection sink failed for %s", msg.detection_id)
+                continue
+            self.counts["detections"] += 1
+            out.append(msg)
+        return out
+
+    def _message(self, det: CameraDetection, stamp_ms: int, pose: Pose | None) -> Detection3D | None:
+        self._seq += 1
+        ident = f"{self.config.robot_id[:40]}-{self._boot}-{self._seq}"
+        try:
+            if self.config.frame == "mission" and pose is not None:
+                p, c = camera_to_mission(pose, self.config.mount, det.position_m[None], det.covariance_m2[None])
+                assert c is not None
+                return to_detection3d(
+                    det, detection_id=ident, robot_id=self.config.robot_id, seq=self._seq,
+                    stamp_ms=stamp_ms, frame="mission", position_m=p[0], covariance_m2=c[0],
+                )  # fmt: skip
+            if self.config.frame == "mission":
+                self.counts["no_pose"] += 1
+            return to_detection3d(
+                det, detection_id=ident, robot_id=self.config.robot_id, seq=self._seq, stamp_ms=stamp_ms
+            )
+        except (VisionError, ValueError) as exc:
+            self.counts["detections_bad"] += 1
+            log.warning("dropping detection %s: %s", ident, exc)
+            return None
+
+    # -- lifetime ------------------------------------------------------------------------------
+
+    def run(self, stop: threading.Event | None = None) -> None:
+        """Process frames until the stream ends, ``max_frames`` is reached or ``stop`` is set."""
+        stop = stop or self._stop
+        while not stop.is_set():
+            if self.config.max_frames and self.counts["frames"] >= self.config.max_frames:
+                return
+            try:
+                if self.step() is None:
+                    return
+            except LinkError:
+                stop.wait(1.0)  # the device may come back (USB replug); retry at 1 Hz
+
+    def start(self) -> None:
+        """Run on a thread named ``vision-<robot_id>``."""
+        if self._thread is None:
+            self._thread = threading.Thread(target=self.run, name=f"vision-{self.config.robot_id}", daemon=True)
+            self._thread.start()
+
+    def close(self) -> None:
+        """Stop the thread and release the source (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=10.0)
+        self.source.close()
+
+    def __enter__(self) -> VisionWorker:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def collect(worker: VisionWorker, frames: int) -> Sequence[Detection3D]:
+    """Run ``frames`` frames synchronously and return everything published (tests, demos)."""
+    out: list[Detection3D] = []
+    for _ in range(frames):
+        got = worker.step()
+        if got is None:
+            break
+        out += got
+    return out

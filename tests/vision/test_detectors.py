@@ -1,0 +1,70 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sarmesh.errors import VisionError
+from sarmesh.vision.calibration import StereoCalibration
+from sarmesh.vision.detection import locate_stereo, to_detection3d
+from sarmesh.vision.detectors.marker import MarkerDetector
+from sarmesh.vision.detectors.people import PeopleDetector
+from sarmesh.vision.detectors.thermal import ThermalDetector
+from sarmesh.vision.scene import SceneObject, render, thermal_to_u8
+
+
+def _scene() -> list[SceneObject]:
+    return [
+        SceneObject("disc", (0.2, 0.1, 2.0), 0.15, temperature_c=35.0),
+        SceneObject("triangle", (-0.4, 0.0, 1.5), 0.08, colour_bgr=(0, 120, 255)),
+        SceneObject("square", (0.5, -0.3, 3.0), 0.1, colour_bgr=(0, 120, 255), temperature_c=60.0),
+    ]
+
+
+def test_thermal_blob_located_in_3d_with_covariance(rig: StereoCalibration) -> None:
+    vl, vr = render(rig.left, _scene()), render(rig.right, _scene())
+    det = ThermalDetector()
+    left, right = det(vl.thermal_c), det(vr.thermal_c)
+    assert [d.label for d in left] == ["thermal"]  # the 60 deg C square is not a body
+    (hit,) = locate_stereo(rig, left, right, sensor="camera.thermal")
+    assert hit.kind == "victim" and 0.5 < hit.confidence <= 1.0
+    assert np.allclose(hit.position_m, [0.2, 0.1, 2.0], atol=0.02)
+    sd = np.sqrt(np.diag(hit.covariance_m2))
+    assert sd[2] > sd[0] > 0  # depth is the uncertain direction
+    msg = to_detection3d(hit, detection_id="r1-1", robot_id="r1", seq=1, stamp_ms=5)
+    assert msg.sensor == "camera.thermal" and msg.frame == "camera"
+
+
+@pytest.mark.parametrize("encoding", ["u8", "centikelvin"])
+def test_thermal_encodings(rig: StereoCalibration, encoding: str) -> None:
+    t = render(rig.left, _scene()).thermal_c
+    frame = thermal_to_u8(t) if encoding == "u8" else np.round((t + 273.15) * 100).astype(np.uint16)
+    hits = ThermalDetector()(frame)
+    assert len(hits) == 1 and hits[0].box_px[2] > 60
+
+
+def test_thermal_bad_frames() -> None:
+    det = ThermalDetector()
+    with pytest.raises(VisionError):
+        det(np.full((10, 10), np.nan, np.float32))
+    with pytest.raises(VisionError):
+        det(np.zeros((10, 10, 3), np.uint8))
+    assert det(np.full((50, 50), 20.0, np.float32)) == []
+
+
+def test_marker_by_colour_and_shape(rig: StereoCalibration) -> None:
+    vl, vr = render(rig.left, _scene()), render(rig.right, _scene())
+    orange = MarkerDetector((0, 80, 200), (60, 180, 255), shape="triangle")
+    left, right = orange(vl.image), orange(vr.image)
+    assert len(left) == 1  # the orange square has the wrong shape
+    (hit,) = locate_stereo(rig, left, right)
+    assert hit.position_m[2] == pytest.approx(1.5, rel=0.01)
+    any_shape = MarkerDetector((0, 80, 200), (60, 180, 255))
+    assert len(any_shape(vl.image)) == 2
+
+
+def test_people_detector_runs_and_is_quiet_on_empty_scenes(rig: StereoCalibration) -> None:
+    det = PeopleDetector()
+    assert det(render(rig.left, _scene()).image) == []
+    assert det(np.zeros((60, 40, 3), np.uint8)) == []
+    with pytest.raises(VisionError):
+        det(np.zeros((0, 0), np.uint8))
