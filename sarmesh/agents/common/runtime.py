@@ -99,6 +99,10 @@ class RobotAgent(ABC):
     def start(self) -> None:
         """Open links, start threads. Called before the robot is announced."""
 
+    def attach(self, session: Session) -> None:
+        """Called once the session is open, before the robot is announced: subscribe to what the control
+        block needs from the mesh (obstacle detections, map layers). Subscriptions belong to ``session``."""
+
     def close(self) -> None:
         """Release hardware. Idempotent."""
 
@@ -158,6 +162,7 @@ class AgentRuntime:
         ]
         for t in self._threads:
             t.start()
+        agent.attach(session)
         # Announce last: whoever sees the robot can task it at once.
         self.announcer = Announcer(session, self.descriptor)
 
