@@ -17,18 +17,14 @@ from __future__ import annotations
 import argparse
 import gc
 import json
-import os
 import signal
 import statistics
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from types import TracebackType
-from typing import IO, Any, Self
+from typing import Any
 
 import zenoh
 
@@ -37,6 +33,7 @@ from sarmesh.middleware import keys
 from sarmesh.middleware.config import ZenohConfig
 from sarmesh.middleware.session import Session
 from sarmesh.middleware.stats import DROPS
+from sarmesh.procs import Child
 from sarmesh.schemas.codec import encode
 from sarmesh.schemas.geometry import Pose, Twist
 from sarmesh.schemas.robot import Health, Mode, Telemetry
@@ -121,87 +118,20 @@ def quiet_gc() -> Iterator[None]:
 
 
 # --- child processes -----------------------------------------------------------------------------
-class BenchChild:
-    """``python -m bench._mesh <argv>`` in its own process group; output collected and searchable."""
+class BenchChild(Child):
+    """``python -m bench._mesh <argv>``: a :class:`sarmesh.procs.Child` that also reads printed stamps."""
 
     def __init__(self, name: str, argv: Sequence[str]) -> None:
-        self.name = name
-        self.lines: list[str] = []
-        self._cond = threading.Condition()
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "bench._mesh", *argv],
-            cwd=ROOT,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            env=env,
-            start_new_session=True,
-        )
-        self._reader = threading.Thread(target=self._read, args=(self.proc.stdout,), name=f"bench-{name}", daemon=True)
-        self._reader.start()
-
-    @property
-    def pid(self) -> int:
-        """The child's process id."""
-        return self.proc.pid
-
-    def _read(self, stream: IO[str] | None) -> None:
-        if stream is None:
-            return
-        for line in stream:
-            with self._cond:
-                self.lines.append(line.rstrip("\n"))
-                self._cond.notify_all()
-        with self._cond:
-            self._cond.notify_all()
-
-    def wait_for(self, prefix: str, timeout_s: float = 20.0) -> str:
-        """The first line starting with ``prefix``; raise with the child's output if none comes."""
-        deadline = time.monotonic() + timeout_s
-        with self._cond:
-            while True:
-                for line in self.lines:
-                    if line.startswith(prefix):
-                        return line
-                left = deadline - time.monotonic()
-                if left <= 0 or (self.proc.poll() is not None and not self._reader.is_alive()):
-                    tail = "\n".join(self.lines[-30:])
-                    raise SarmeshError(f"{self.name}: no line {prefix!r} (exit {self.proc.poll()}):\n{tail}")
-                self._cond.wait(min(left, 0.5))
+        super().__init__(name, argv, module="bench._mesh", cwd=ROOT)
 
     def stamp(self, prefix: str, timeout_s: float = 20.0) -> float:
         """The wall-clock time (s) printed as ``<prefix> <time>``."""
-        return float(self.wait_for(prefix + " ", timeout_s).split()[1])
+        line = self.wait_for(prefix + " ", timeout_s)
+        return float(line[line.index(prefix + " ") :].split()[1])
 
     def signal(self, sig: int) -> None:
-        """Send ``sig`` to the child (by its pid)."""
-        if self.proc.poll() is None:
-            try:
-                os.kill(self.proc.pid, sig)
-            except ProcessLookupError:
-                pass
-
-    def stop(self, timeout_s: float = 5.0) -> int:
-        """Resume if frozen, SIGTERM, SIGKILL after ``timeout_s``; return the exit code. Idempotent."""
-        if self.proc.poll() is None:
-            self.signal(signal.SIGCONT)
-            self.signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.signal(signal.SIGKILL)
-                self.proc.wait(timeout_s)
-        self._reader.join(timeout=2.0)
-        return self.proc.returncode
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.stop()
+        """Send ``sig`` to the child."""
+        self.kill(sig)
 
 
 def wait_until(probe: Callable[[], bool], timeout_s: float, what: str) -> None:

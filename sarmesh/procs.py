@@ -31,11 +31,20 @@ def endpoint(port: int) -> str:
 
 
 class Child:
-    """One ``python -m sarmesh ...`` child; output is collected and searchable."""
+    """One ``python -m <module> ...`` child (``sarmesh`` by default) in its own process group; output is
+    collected and searchable. A context manager; ``stop()`` may be called twice."""
 
-    def __init__(self, name: str, argv: Sequence[str], env: dict[str, str] | None = None) -> None:
+    def __init__(
+        self,
+        name: str,
+        argv: Sequence[str],
+        env: dict[str, str] | None = None,
+        *,
+        module: str = "sarmesh",
+        cwd: str | Path | None = None,
+    ) -> None:
         self.name = name
-        self.argv = [sys.executable, "-m", "sarmesh", *argv]
+        self.argv = [sys.executable, "-m", module, *argv]
         self.lines: list[str] = []
         self._cond = threading.Condition()
         full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
@@ -45,6 +54,7 @@ class Child:
             stderr=subprocess.STDOUT,
             text=True,
             env=full_env,
+            cwd=cwd,
             start_new_session=True,
         )
         self._reader = threading.Thread(target=self._read, args=(self.proc.stdout,), name=f"child-{name}", daemon=True)
@@ -89,9 +99,15 @@ class Child:
             except ProcessLookupError:
                 pass
 
+    @property
+    def pid(self) -> int:
+        """The child's process id (also its process group id)."""
+        return self.proc.pid
+
     def stop(self, timeout_s: float = 5.0) -> int:
-        """SIGTERM, then SIGKILL after ``timeout_s``; return the exit code. Idempotent."""
+        """Resume if frozen, SIGTERM, then SIGKILL after ``timeout_s``; return the exit code. Idempotent."""
         if self.proc.poll() is None:
+            self.kill(signal.SIGCONT)
             self.kill(signal.SIGTERM)
             try:
                 self.proc.wait(timeout_s)
@@ -102,6 +118,14 @@ class Child:
         if self.proc.stdout is not None:
             self.proc.stdout.close()
         return self.proc.returncode
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.stop()
 
 
 class ProcessGroup:
