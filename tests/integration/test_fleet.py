@@ -223,6 +223,10 @@ def test_garbage_on_every_key_moves_nothing_and_kills_nothing(fleet: Fleet) -> N
         assert h.wait(30).state == TaskState.SUCCEEDED
     for child in fleet.agents.values():
         assert child.proc.poll() is None, child.output()
+    # Every refused payload is counted and logged by the robot (first one per key and reason).
+    out = fleet.agents["rover-1"]
+    for where in ("teleop", "estop", "tasks"):
+        out.wait_for(f"dropped input on sarmesh/{m}/{'robots/rover-1/' if where != 'estop' else ''}{where}", 10)
 
 
 def test_fleet_cli_prints_the_table(fleet: Fleet) -> None:
