@@ -131,7 +131,7 @@ def dropout() -> None:
             if r.robot_id != "r1"
         ]
         t0 = time.perf_counter()
-        re = plan_coverage(mission, survivors, covered=covered)
+        re = plan_coverage(mission, survivors, covered=covered, previous=plan)
         dt = time.perf_counter() - t0
         # Baseline 1: the whole orphan remainder goes to the survivor nearest to it, others keep their rest.
         lost_rest = [c for c in plan.robot("r1").cells if not covered[c]]
@@ -154,6 +154,10 @@ def dropout() -> None:
 
 
 def main() -> None:
+    print(
+        "makespan = slowest robot's walk (every visited cell: revisits and transit included) / its rate; "
+        "lower bound = free reachable cells / sum of rates"
+    )
     scenario_table()
     equal_share_baseline()
     timing()

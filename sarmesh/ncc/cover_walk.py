@@ -17,35 +17,30 @@ import numpy.typing as npt
 
 from sarmesh.errors import PlanningError
 from sarmesh.ncc.grid_geometry import Cell
+from sarmesh.ncc.path_cover_walk import grid_neighbours
 
 _STEPS = ((1, 0), (0, 1), (-1, 0), (0, -1))
 
 
-def cover_walk(region: npt.NDArray[np.bool_], traversable: npt.NDArray[np.bool_], start: Cell) -> list[Cell]:
+def cover_walk(
+    region: npt.NDArray[np.bool_],
+    traversable: npt.NDArray[np.bool_],
+    start: Cell,
+    traversable_nbrs: list[tuple[int, ...]] | None = None,
+) -> list[Cell]:
     """Cells in visiting order, from ``start``; consecutive cells are 4-adjacent and all in ``traversable``.
 
-    ``region`` ⊆ ``traversable``. Raises PlanningError if some region cell cannot be reached from ``start``.
+    ``region`` ⊆ ``traversable``. ``traversable_nbrs`` is ``path_cover_walk.grid_neighbours(traversable)``
+    if the caller has it (same S, E, N, W order). Raises PlanningError if some region cell cannot be
+    reached from ``start``.
     """
     h, w = region.shape
     if not traversable[start]:
         raise PlanningError(f"walk start {start} is not traversable")
     n = h * w
     reg = region.ravel().tolist()
-    trav = traversable.ravel().tolist()
-    nbrs: list[tuple[int, ...]] = [()] * n
     offs = (w, 1, -w, -1)
-    for idx in np.flatnonzero(traversable).tolist():
-        r, c = divmod(idx, w)
-        out = []
-        if r + 1 < h and trav[idx + w]:
-            out.append(idx + w)
-        if c + 1 < w and trav[idx + 1]:
-            out.append(idx + 1)
-        if r > 0 and trav[idx - w]:
-            out.append(idx - w)
-        if c > 0 and trav[idx - 1]:
-            out.append(idx - 1)
-        nbrs[idx] = tuple(out)
+    nbrs = grid_neighbours(traversable) if traversable_nbrs is None else traversable_nbrs
     unvisited = reg[:]
     deg = [0] * n
     solid = [0] * n  # blocked/outside/visited 4-neighbours: hugging them leaves no gaps

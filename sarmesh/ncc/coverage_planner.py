@@ -31,8 +31,13 @@ from sarmesh.ncc.mission import PLATFORMS, MissionDefinition, Platform
 from sarmesh.ncc.path_cover_walk import grid_neighbours, path_cover_walk
 from sarmesh.ncc.region_balance import balance_regions, is_simple
 from sarmesh.ncc.region_split import repair_connectivity, tune_voronoi
+from sarmesh.ncc.remaining_split import RemainingSplit, split_remaining
 
 _FOUR = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], dtype=bool)
+_BLOCK_SLACK = 0.01  # fraction of a target a whole-block split may miss it by before cells are moved
+_RETRY_ERROR = 0.02  # worst share error after balancing that triggers a second split with farther seeds
+_RETRY_BLOCK_ERROR = 0.05  # same, for the whole-block split before cell-level moves
+_RETRY_SPACING = 8.0  # cells (blocks on the 2x2 grid)
 _SEED_SPACING = 3.0  # cells; closer seeds make the Voronoi offsets too coarse to balance
 
 
@@ -120,15 +125,17 @@ def _snap(cell: Cell, mask: npt.NDArray[np.bool_], nearest: npt.NDArray[np.intp]
     return (int(nearest[0, r, c]), int(nearest[1, r, c]))
 
 
-def _spread_seeds(starts: Sequence[Cell], masks: Sequence[npt.NDArray[np.bool_]]) -> list[Cell]:
+def _spread_seeds(
+    starts: Sequence[Cell], masks: Sequence[npt.NDArray[np.bool_]], spacing: float = _SEED_SPACING
+) -> list[Cell]:
     """Seeds for the Voronoi: each robot's cell, moved a few cells away where robots crowd together."""
     seeds: list[Cell] = []
     for s, mask in zip(starts, masks, strict=True):
-        if all(math.dist(s, q) >= _SEED_SPACING for q in seeds):
+        if all(math.dist(s, q) >= spacing for q in seeds):
             seeds.append(s)
             continue
         h, w = mask.shape
-        rad = 6
+        rad = max(6, int(2 * spacing))
         r0, r1 = max(0, s[0] - rad), min(h, s[0] + rad + 1)
         c0, c1 = max(0, s[1] - rad), min(w, s[1] + rad + 1)
         local = mask[r0:r1, c0:c1]
@@ -142,14 +149,16 @@ def _spread_seeds(starts: Sequence[Cell], masks: Sequence[npt.NDArray[np.bool_]]
             if (r, c) in taken:
                 continue
             gap = min((math.dist((r, c), q) for q in seeds), default=math.inf)
-            key = (min(gap, _SEED_SPACING), -math.dist((r, c), s))
+            key = (min(gap, spacing), -math.dist((r, c), s))
             if key > best_key:
                 best, best_key = (r, c), key
         seeds.append(best)
     return seeds
 
 
-def _spread_block_seeds(starts: Sequence[Cell], masks: Sequence[npt.NDArray[np.bool_]]) -> list[Cell]:
+def _spread_block_seeds(
+    starts: Sequence[Cell], masks: Sequence[npt.NDArray[np.bool_]], spacing: float = _SEED_SPACING
+) -> list[Cell]:
     """Seeds spread on the 2×2-block grid, mapped back to a traversable cell of each chosen block."""
     h, w = masks[0].shape
     h2, w2 = (h + 1) // 2, (w + 1) // 2
@@ -158,7 +167,7 @@ def _spread_block_seeds(starts: Sequence[Cell], masks: Sequence[npt.NDArray[np.b
         pad = np.zeros((h2 * 2, w2 * 2), dtype=bool)
         pad[:h, :w] = m
         coarse.append(np.asarray(pad.reshape(h2, 2, w2, 2).any(axis=(1, 3))))
-    cseeds = _spread_seeds([(s[0] // 2, s[1] // 2) for s in starts], coarse)
+    cseeds = _spread_seeds([(s[0] // 2, s[1] // 2) for s in starts], coarse, spacing)
     out = []
     for (br, bc), s, m in zip(cseeds, starts, masks, strict=True):
         if (s[0] // 2, s[1] // 2) == (br, bc):
@@ -167,6 +176,20 @@ def _spread_block_seeds(starts: Sequence[Cell], masks: Sequence[npt.NDArray[np.b
         cells = [(r, c) for r in (2 * br, 2 * br + 1) for c in (2 * bc, 2 * bc + 1) if r < h and c < w and m[r, c]]
         out.append(min(cells, key=lambda rc: math.dist(rc, s)) if cells else s)
     return out
+
+
+def _worst_share_error(owner: npt.NDArray[np.int32], cover: npt.NDArray[np.bool_], targets: Sequence[int]) -> float:
+    """Largest |cells − target| ÷ target over the territories."""
+    sizes = np.bincount(owner[cover & (owner >= 0)], minlength=len(targets))
+    return max(abs(int(n) - t) / max(t, 1) for n, t in zip(sizes.tolist(), targets, strict=False))
+
+
+def _near_targets(
+    owner: npt.NDArray[np.int32], cover: npt.NDArray[np.bool_], targets: Sequence[int], slack: float
+) -> bool:
+    """Whether every territory holds its target number of cover cells within ``slack`` (fraction) or 2 cells."""
+    sizes = np.bincount(owner[cover & (owner >= 0)], minlength=len(targets))
+    return all(abs(int(n) - t) <= max(slack * t, 2.0) for n, t in zip(sizes.tolist(), targets, strict=False))
 
 
 def _trim_to_caps(
@@ -204,7 +227,7 @@ def _best_walk(
     a = path_cover_walk(region, traversable, start, nbrs)
     if len(a) <= 1.02 * int(region.sum()) + 2:
         return a
-    b = cover_walk(region, traversable, start)
+    b = cover_walk(region, traversable, start, nbrs)
     return a if len(a) <= len(b) else b
 
 
@@ -257,13 +280,42 @@ def _split_blocks(
     return owner, split.offsets, cseeds
 
 
+def _keep_previous(
+    previous: CoveragePlan | None,
+    robots: Sequence[PlannerRobot],
+    cover: npt.NDArray[np.bool_],
+    elig: npt.NDArray[np.bool_],
+    starts: Sequence[Cell],
+    rates: Sequence[float],
+    trav: dict[Platform, npt.NDArray[np.bool_]],
+    nbrs: dict[Platform, list[tuple[int, ...]]],
+    trimming: bool,
+) -> RemainingSplit | None:
+    """The keep-your-own-cells candidate, or None where it does not apply (joins, mixed platforms, caps)."""
+    if previous is None or trimming or len(trav) != 1 or previous.owner.shape != cover.shape:
+        return None
+    index = {rp.robot_id: i for i, rp in enumerate(previous.robots)}
+    if any(r.robot_id not in index for r in robots):
+        return None  # a newcomer has no cells of its own: only a full re-split gives it a share
+    ((platform, mask),) = trav.items()
+    own = [cover & elig[i] & (previous.owner == index[r.robot_id]) for i, r in enumerate(robots)]
+    return split_remaining(
+        cover, own, starts, rates, mask, lambda region, start: _best_walk(region, mask, start, nbrs[platform])
+    )
+
+
 def plan_coverage(
     mission: MissionDefinition,
     robots: Sequence[PlannerRobot],
     covered: npt.NDArray[np.bool_] | None = None,
     balance_paths: bool = True,
+    previous: CoveragePlan | None = None,
 ) -> CoveragePlan:
     """Split the not-yet-covered searchable cells among ``robots`` from their current cells.
+
+    With ``previous`` (the plan being replaced, e.g. after a robot was lost), a second candidate keeps
+    each robot's uncovered cells of its previous region and splits only the rest by remaining time
+    (:mod:`remaining_split`); the candidate with the smaller makespan is returned.
 
     Raises PlanningError when there is nothing to plan for: no robot, duplicate ids, or no robot able to
     reach any cell to search. Cells no robot can reach are returned in ``unreachable``; cells beyond the
@@ -329,40 +381,63 @@ def plan_coverage(
         split_targets = targets
     masks = [trav[r.platform] for r in robots]
     blocks = _block_aligned(cover, masks) >= 0.9
-    seeds = _spread_block_seeds(starts, masks) if blocks else _spread_seeds(starts, masks)
-    dist = np.full((k, *grid.shape), np.inf)
-    for p, mask in trav.items():
-        members = [i for i, r in enumerate(robots) if r.platform == p]
-        dist[members] = distances_from(mask, [seeds[i] for i in members])
-    if blocks:
-        # Split whole 2×2 blocks first so regions are unions of whole blocks: their walks can then be
-        # Hamiltonian (STC's property); the cell-level pass below only fixes the last few cells.
-        coarse_owner, coarse_offsets, cseeds = _split_blocks(cover, robots, trav, seeds, split_targets)
-        moved = [i for i, (s, b) in enumerate(zip(seeds, cseeds, strict=True)) if (s[0] // 2, s[1] // 2) != b]
-        for i in moved:
-            # Block balancing moved this seed; re-anchor it on a traversable cell of its new block.
-            br, bc = cseeds[i]
-            cand = [
-                (r, c)
-                for r in (2 * br, 2 * br + 1)
-                for c in (2 * bc, 2 * bc + 1)
-                if r < grid.height and c < grid.width and masks[i][r, c]
-            ]
-            if cand:
-                seeds[i] = cand[0]
-                dist[i] = distances_from(masks[i], [seeds[i]])[0]
-        owner = np.kron(coarse_owner, np.ones((2, 2), dtype=np.int32))[: grid.height, : grid.width]
-        owner = np.where(np.isfinite(dist).any(axis=0), owner, -1).astype(np.int32)
-        for i in range(k):
-            owner[(owner == i) & ~np.isfinite(dist[i])] = -1
-        offsets = 2.0 * coarse_offsets
-        notes.append("split on 2x2 blocks")
-    else:
-        split = tune_voronoi(dist, cover, split_targets)
-        owner, offsets = split.owner, split.offsets
-    owner = repair_connectivity(owner, dist, offsets, seeds)
-    keys = dist + offsets[:, None, None]
-    owner = balance_regions(owner, cover, keys, split_targets, seeds)
+
+    def split(
+        spacing: float,
+    ) -> tuple[npt.NDArray[np.int32], list[Cell], npt.NDArray[np.float64], list[str], float]:
+        """Seeds, Voronoi, balance; owner, final seeds, keys, notes and the share error before cell moves."""
+        notes: list[str] = []
+        seeds = _spread_block_seeds(starts, masks, spacing) if blocks else _spread_seeds(starts, masks, spacing)
+        dist = np.full((k, *grid.shape), np.inf)
+        for p, mask in trav.items():
+            members = [i for i, r in enumerate(robots) if r.platform == p]
+            dist[members] = distances_from(mask, [seeds[i] for i in members])
+        if blocks:
+            # Split whole 2×2 blocks first so regions are unions of whole blocks: their walks can then be
+            # Hamiltonian (STC's property); the cell-level pass below only fixes the last few cells.
+            coarse_owner, coarse_offsets, cseeds = _split_blocks(cover, robots, trav, seeds, split_targets)
+            moved = [i for i, (s, b) in enumerate(zip(seeds, cseeds, strict=True)) if (s[0] // 2, s[1] // 2) != b]
+            for i in moved:
+                # Block balancing moved this seed; re-anchor it on a traversable cell of its new block.
+                br, bc = cseeds[i]
+                cand = [
+                    (r, c)
+                    for r in (2 * br, 2 * br + 1)
+                    for c in (2 * bc, 2 * bc + 1)
+                    if r < grid.height and c < grid.width and masks[i][r, c]
+                ]
+                if cand:
+                    seeds[i] = cand[0]
+                    dist[i] = distances_from(masks[i], [seeds[i]])[0]
+            owner = np.kron(coarse_owner, np.ones((2, 2), dtype=np.int32))[: grid.height, : grid.width]
+            owner = np.where(np.isfinite(dist).any(axis=0), owner, -1).astype(np.int32)
+            for i in range(k):
+                owner[(owner == i) & ~np.isfinite(dist[i])] = -1
+            offsets = 2.0 * coarse_offsets
+            notes.append("split on 2x2 blocks")
+        else:
+            vor = tune_voronoi(dist, cover, split_targets)
+            owner, offsets = vor.owner, vor.offsets
+        owner = repair_connectivity(owner, dist, offsets, seeds)
+        keys = dist + offsets[:, None, None]
+        coarse_err = _worst_share_error(owner, cover, split_targets)
+        if not (blocks and _near_targets(owner, cover, split_targets, _BLOCK_SLACK)):
+            # Cell-level moves break whole blocks (each broken block costs revisits), so a block split already
+            # near its targets is kept as it is.
+            owner = balance_regions(owner, cover, keys, split_targets, seeds)
+        return owner, seeds, keys, notes, coarse_err
+
+    owner, seeds, keys, split_notes, coarse_err = split(_SEED_SPACING)
+    err = _worst_share_error(owner, cover, split_targets)
+    if err > _RETRY_ERROR or (blocks and coarse_err > _RETRY_BLOCK_ERROR):
+        # Balancing got stuck (typically a robot walled in by crowded neighbours), or whole-block balancing
+        # did and cell moves had to make up for it (revisits): seeds farther apart.
+        retry = split(_RETRY_SPACING)
+        err2 = _worst_share_error(retry[0], cover, split_targets)
+        if err2 < err or (err2 <= _RETRY_ERROR and retry[4] < coarse_err):
+            owner, seeds, keys, split_notes, _ = retry
+            split_notes.append(f"seeds re-spread {_RETRY_SPACING:.0f} cells apart")
+    notes.extend(split_notes)
     if trimming:
         owner = _trim_to_caps(owner, cover, keys, targets, seeds)
 
@@ -393,6 +468,13 @@ def plan_coverage(
             new = max(len(p) / rt for p, rt in zip(paths2, rates, strict=True))
             if new < old:
                 owner, paths = owner2, paths2
+    kept = _keep_previous(previous, robots, cover, elig, starts, rates, trav, nbrs, trimming)
+    if kept is not None:
+        old_t = max(len(p) / rt for p, rt in zip(paths, rates, strict=True))
+        new_t = max(len(p) / rt for p, rt in zip(kept.paths, rates, strict=True))
+        if new_t < old_t:
+            owner, paths = kept.owner, [list(p) for p in kept.paths]
+            notes.append("kept each robot's remaining cells; split the orphaned cells by remaining time")
     owner_out = np.where(cover & (owner >= 0), owner, -1).astype(np.int32)
     plans = []
     for i, r in enumerate(robots):

@@ -50,3 +50,22 @@ def distances_from(mask: npt.NDArray[np.bool_], sources: Sequence[Cell]) -> npt.
         d[:, ~mask] = np.inf
         out[valid] = d
     return out
+
+
+def step_distances(mask: npt.NDArray[np.bool_], sources: Sequence[Cell]) -> npt.NDArray[np.float64]:
+    """``len(sources)`` × H × W counts of 4-adjacent steps from each source through ``mask``; ``inf`` if none."""
+    h, w = mask.shape
+    idx = np.arange(h * w).reshape(h, w)
+    right = mask[:, :-1] & mask[:, 1:]
+    down = mask[:-1, :] & mask[1:, :]
+    r = np.concatenate([idx[:, :-1][right], idx[:-1, :][down]])
+    c = np.concatenate([idx[:, 1:][right], idx[1:, :][down]])
+    graph = coo_matrix((np.ones(len(r)), (r, c)), shape=(h * w, h * w)).tocsr()
+    out = np.full((len(sources), h, w), np.inf)
+    valid = [k for k, s in enumerate(sources) if 0 <= s[0] < h and 0 <= s[1] < w and mask[s]]
+    if valid:
+        d = dijkstra(graph, directed=False, unweighted=True, indices=[int(idx[sources[k]]) for k in valid])
+        d = np.atleast_2d(d).reshape(len(valid), h, w)
+        d[:, ~mask] = np.inf
+        out[valid] = d
+    return out

@@ -248,16 +248,26 @@ def _transit(src: int, nbrs_t: list[tuple[int, ...]], targets: dict[int, int]) -
     return None
 
 
-def _orders(is_cycle: bool, seq: list[int]) -> list[list[int]]:
-    """Ways to walk a piece whole: a path from either end; a cycle from any cell in either direction."""
+def _ends(is_cycle: bool, seq: list[int]) -> list[tuple[int, int, int, bool]]:
+    """Ways to walk a piece whole as (first, last, rotation, forward): a path from either end; a cycle from
+    any cell in either direction. :func:`_order` builds the cell list of one of them."""
     if not is_cycle:
-        return [seq, seq[::-1]] if len(seq) > 1 else [seq]
+        return (
+            [(seq[0], seq[-1], 0, True), (seq[-1], seq[0], 0, False)] if len(seq) > 1 else [(seq[0], seq[0], 0, True)]
+        )
+    m = len(seq)
     out = []
-    for i in range(len(seq)):
-        rot = seq[i:] + seq[:i]
-        out.append(rot)
-        out.append([rot[0], *rot[:0:-1]])
+    for i in range(m):
+        out.append((seq[i], seq[i - 1], i, True))
+        out.append((seq[i], seq[(i + 1) % m], i, False))
     return out
+
+
+def _order(is_cycle: bool, seq: list[int], i: int, forward: bool) -> list[int]:
+    if not is_cycle:
+        return seq if forward else seq[::-1]
+    rot = seq[i:] + seq[:i]
+    return rot if forward else [rot[0], *rot[:0:-1]]
 
 
 def path_cover_walk(
@@ -271,7 +281,7 @@ def path_cover_walk(
     ``traversable_nbrs`` is :func:`grid_neighbours` of ``traversable``, if the caller has it. Raises
     PlanningError if ``start`` is not traversable or some region cell cannot be reached from it.
     """
-    h, w = region.shape
+    w = region.shape[1]
     if not traversable[start]:
         raise PlanningError(f"walk start {start} is not traversable")
     region = region & traversable
@@ -279,11 +289,19 @@ def path_cover_walk(
     cells = np.flatnonzero(region).tolist()
     if not cells:
         return [start]
-    pinned = s if region[start] else -1
-    links = _two_matching(region, pinned)
+    # Match and splice on the region's bounding box: per-cell tables then scale with the region, not the map.
+    rr, cc = np.nonzero(region)
+    r0, c0 = int(rr.min()), int(cc.min())
+    sub = region[r0 : int(rr.max()) + 1, c0 : int(cc.max()) + 1]
+    hs, ws = sub.shape
+    local = (rr - r0) * ws + (cc - c0)
+    pinned = (start[0] - r0) * ws + (start[1] - c0) if region[start] else -1
+    links = _two_matching(sub, pinned)
     cap = {pinned: 1} if pinned >= 0 else {}
-    _splice(links, cells, w, h, cap)
-    pieces = _pieces_of(links, cells)
+    _splice(links, local.tolist(), ws, hs, cap)
+    to_global = {int(a): int(b) for a, b in zip(local.tolist(), cells, strict=True)}
+    pieces = [(cyc, [to_global[v] for v in seq]) for cyc, seq in _pieces_of(links, local.tolist())]
+    pinned = s if region[start] else -1
     nbrs_t = grid_neighbours(traversable) if traversable_nbrs is None else traversable_nbrs
     walk = [s]
     remaining: dict[int, tuple[bool, list[int]]] = dict(enumerate(pieces))
@@ -302,19 +320,18 @@ def path_cover_walk(
         pos: dict[int, int] = {}
         for i, v in enumerate(walk[:-1]):
             pos.setdefault(v, i)
-        best: tuple[int, int, int, list[int]] | None = None  # (estimated extra cells, pid, walk index, cells)
+        # (estimated extra cells, pid, walk index, (rotation, forward))
+        best: tuple[int, int, int, tuple[int, bool]] | None = None
         for pid, (is_cycle, seq) in remaining.items():
-            orders = _orders(is_cycle, seq)
-            for order in orders:
-                for u in nbrs_t[order[0]]:
+            for first, end, rot, fwd in _ends(is_cycle, seq):
+                for u in nbrs_t[first]:
                     i = pos.get(u, -1)
                     if i < 0:
                         continue
                     back = walk[i + 1]
-                    end = order[-1]
                     est = abs(end // w - back // w) + abs(end % w - back % w) - 1
                     if best is None or est < best[0]:
-                        best = (est, pid, i, order)
+                        best = (est, pid, i, (rot, fwd))
                 if best is not None and best[0] == 0:
                     break
         leg = _transit(walk[-1], nbrs_t, entry)
@@ -322,7 +339,8 @@ def path_cover_walk(
             left = sum(len(p[1]) for p in remaining.values())
             raise PlanningError(f"{left} region cells cannot be reached from {start}")
         if best is not None and (leg is None or best[0] < max(len(leg) - 1, 0)):
-            _, pid, i, order = best
+            _, pid, i, (rot, fwd) = best
+            order = _order(*remaining[pid], rot, fwd)
             # A transit may already have crossed the piece's far end; then it rejoins there.
             back_leg = _transit(order[-1], nbrs_t, {walk[i + 1]: 0}) or []
             walk[i + 1 : i + 1] = order[:-1] if order[-1] == walk[i + 1] else order + back_leg[:-1]

@@ -193,3 +193,29 @@ def test_bad_fleets_are_rejected() -> None:
         plan_coverage(only_rubble, ground(10, [(0, 0)]))
     with pytest.raises(PlanningError, match="nothing left"):
         plan_coverage(mission, ground(10, [(0, 0)]), covered=np.ones((10, 10), dtype=bool))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_replan_after_loss_keeping_own_cells(seed: int) -> None:
+    mission = mission_from_grid("t", maps.blocks(30, 0.17, seed), 1.0)
+    plan = plan_coverage(mission, ground(30, SPREAD))
+    covered = np.zeros(mission.grid.shape, dtype=bool)
+    positions = []
+    for rp in plan.robots:
+        half = rp.path[: len(rp.path) // 2]
+        for c in half:
+            covered[c] = True
+        positions.append(half[-1])
+    survivors = [PlannerRobot(f"r{i}", "ground", positions[i], 1.0, 1.0) for i in (0, 2)]
+    full = plan_coverage(mission, survivors, covered=covered)
+    replan = plan_coverage(mission, survivors, covered=covered, previous=plan)
+    remaining = mission.coverable() & ~covered
+    assert not ((replan.owner >= 0) & ~remaining).any(), "covered cells must not be re-assigned"
+    assert int((replan.owner >= 0).sum()) + len(replan.unreachable) == int(remaining.sum())
+    assert replan.makespan_s <= full.makespan_s  # the keep-own candidate is only taken when it is shorter
+    trav = mission.traversable("ground")
+    for i, rp in enumerate(replan.robots):
+        assert rp.path[0] == positions[(0, 2)[i]]
+        for a, b in zip(rp.path, rp.path[1:], strict=False):
+            assert abs(a[0] - b[0]) + abs(a[1] - b[1]) == 1 and trav[b]
+        assert set(rp.cells) <= set(rp.path)

@@ -1,0 +1,168 @@
+"""Re-split after a fleet change by remaining time: survivors keep their own uncovered cells, orphans are cut up.
+
+Each survivor keeps what is left of its previous region and walks it first (its old walk's tail is usually
+a revisit-free path from where it stands). The orphaned cells (previous regions of robots that left, or
+cells nobody held) are covered by one walk ``Q``; ``Q`` is cut into contiguous segments, one per survivor
+in some order, and each survivor appends a shortest transit from its own walk's end to the nearer end of
+its segment. Cut points come from a bisection on the finishing time T: in order, each survivor takes the
+longest segment it can finish by T (own walk + transit + segment, in cells ÷ rate) — so shares equalise
+*remaining* time, transit included, rather than region sizes. Small fleets try every order.
+
+Units: cells and seconds, as in :mod:`sarmesh.ncc.coverage_planner`.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from sarmesh.ncc.geodesic_distance import step_distances
+from sarmesh.ncc.grid_geometry import Cell
+
+Walker = Callable[[npt.NDArray[np.bool_], Cell], list[Cell]]
+_MAX_ORDERS = 24  # all orders up to 4 survivors; beyond that a nearest-first order only
+
+
+@dataclass(frozen=True)
+class RemainingSplit:
+    """Owner per cell (survivor index, −1 elsewhere) over the cells to cover, and each survivor's walk."""
+
+    owner: npt.NDArray[np.int32]
+    paths: tuple[tuple[Cell, ...], ...]
+
+
+def _bfs_path(dist_to: npt.NDArray[np.float64], frm: Cell, traversable: npt.NDArray[np.bool_]) -> list[Cell]:
+    """Cells after ``frm`` down to the source of ``dist_to`` (4-adjacent steps, strictly decreasing distance)."""
+    h, w = traversable.shape
+    out: list[Cell] = []
+    cur = frm
+    while dist_to[cur] > 0:
+        r, c = cur
+        for nr, nc in ((r + 1, c), (r - 1, c), (r, c + 1), (r, c - 1)):
+            if 0 <= nr < h and 0 <= nc < w and dist_to[nr, nc] == dist_to[cur] - 1:
+                cur = (nr, nc)
+                break
+        else:  # pragma: no cover - distances from step_distances always descend
+            raise AssertionError("distance field does not descend")
+        out.append(cur)
+    return out
+
+
+def split_remaining(
+    cover: npt.NDArray[np.bool_],
+    own: Sequence[npt.NDArray[np.bool_]],
+    starts: Sequence[Cell],
+    rates: Sequence[float],
+    traversable: npt.NDArray[np.bool_],
+    walk: Walker,
+) -> RemainingSplit | None:
+    """Split ``cover`` among survivors that keep ``own[i]`` (⊆ cover); None if some cover cell is unreachable.
+
+    All survivors share one ``traversable`` mask (one platform). ``walk(region, start)`` is the per-region
+    coverage walk to use.
+    """
+    k = len(starts)
+    mine = np.zeros(cover.shape, dtype=bool)
+    walks: list[list[Cell]] = []
+    for i in range(k):
+        region = own[i] & cover & ~mine
+        mine |= region
+        walks.append(walk(region, starts[i]) if region.any() else [starts[i]])
+    pool = cover & ~mine
+    owner = np.full(cover.shape, -1, dtype=np.int32)
+    for i in range(k):
+        owner[own[i] & cover & (owner < 0)] = i
+    if not pool.any():
+        return RemainingSplit(owner=owner, paths=tuple(tuple(p) for p in walks))
+    ends = [p[-1] for p in walks]
+    d_end = step_distances(traversable, ends)
+    # Start the orphan walk at the pool cell nearest to any survivor's walk end.
+    near = np.where(pool, d_end.min(axis=0), np.inf)
+    if not np.isfinite(near).any():
+        return None
+    q_start = np.unravel_index(int(np.argmin(near)), near.shape)
+    q = walk(pool, (int(q_start[0]), int(q_start[1])))
+    qa = np.asarray(q)
+    lens = np.array([len(p) for p in walks], dtype=np.float64)
+    rate = np.asarray(rates, dtype=np.float64)
+    dq = d_end[:, qa[:, 0], qa[:, 1]]  # k × |Q|: transit steps from each walk end to each Q cell
+    if not np.isfinite(dq).all():
+        return None
+    n = len(q)
+
+    def cut(order: Sequence[int], t: float) -> list[tuple[int, int, int]] | None:
+        """(survivor, first, last+1) segments in order finishing by t, or None if Q is not used up."""
+        pos, segs = 0, []
+        for i in order:
+            if pos >= n:
+                break
+            if lens[i] / rate[i] > t + 1e-9:
+                continue
+            ln = np.arange(1, n - pos + 1)
+            entry = np.minimum(dq[i, pos], dq[i, pos:n])
+            # Own walk + transit (the entry cell counted once) + segment.
+            time = (lens[i] + np.maximum(entry - 1.0, 0.0) + ln) / rate[i]
+            ok = np.flatnonzero(time <= t + 1e-9)
+            if not len(ok):
+                continue
+            take = int(ok[-1]) + 1
+            segs.append((i, pos, pos + take))
+            pos += take
+        return segs if pos >= n else None
+
+    if k <= 4:
+        orders: list[tuple[int, ...]] = list(itertools.permutations(range(k)))[:_MAX_ORDERS]
+    else:
+        orders = [tuple(np.argsort(dq[:, 0], kind="stable").tolist())]
+    total = float(lens.sum() + n)
+    hi = max(float(((lens + dq.max(axis=1) + n) / rate).min()), float((lens / rate).max()))
+    lo = total / float(rate.sum()) * 0.5
+    best: tuple[float, list[tuple[int, int, int]]] | None = None
+    for order in orders:
+        if cut(order, hi) is None:
+            continue
+        a, b = lo, hi if best is None else min(hi, best[0])
+        if cut(order, b) is None:
+            continue
+        for _ in range(40):
+            mid = 0.5 * (a + b)
+            if cut(order, mid) is None:
+                a = mid
+            else:
+                b = mid
+            if b - a <= 1e-3 * b:
+                break
+        segs = cut(order, b)
+        if segs is not None and (best is None or b < best[0]):
+            best = (b, segs)
+    if best is None:
+        return None
+    paths = [list(p) for p in walks]
+    for i, s0, s1 in best[1]:
+        seg = q[s0:s1]
+        if dq[i, s1 - 1] < dq[i, s0]:
+            seg = seg[::-1]
+        own_first = paths[i] + _join(paths[i][-1], seg, traversable)
+        # Alternatives the cut did not price: segment first, then the own cells; or one walk of both.
+        lead = [starts[i], *_join(starts[i], seg, traversable)]
+        rest = own[i] & cover & (owner == i)
+        seg_first = lead + walk(rest, lead[-1])[1:] if rest.any() else lead
+        region = rest.copy()
+        for c in seg:
+            if pool[c] and owner[c] < 0:
+                owner[c] = i
+                region[c] = True
+        merged = walk(region, starts[i])
+        paths[i] = min((own_first, seg_first, merged), key=len)
+    return RemainingSplit(owner=owner, paths=tuple(tuple(p) for p in paths))
+
+
+def _join(at: Cell, seg: list[Cell], traversable: npt.NDArray[np.bool_]) -> list[Cell]:
+    """Transit from ``at`` to ``seg[0]`` followed by ``seg`` (``at`` itself excluded)."""
+    leg = _bfs_path(step_distances(traversable, [seg[0]])[0], at, traversable)
+    # leg ends on seg[0]; an empty leg means the walk already stands there.
+    return leg[:-1] + seg if leg else seg[1:]
