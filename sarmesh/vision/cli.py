@@ -1,17 +1,23 @@
 """``sarmesh vision calibrate`` and ``sarmesh vision run --config``.
 
-The lead's ``sarmesh/cli.py`` calls :func:`add_commands`. ``vision run`` sends detections to the sink
-made by :data:`SINK_FACTORY` (``(config_doc, robot_id) -> sink``); the default prints JSON lines, and
-the middleware wiring replaces it with one that puts them in the robot's durable outbox.
+The lead's ``sarmesh/cli.py`` calls :func:`add_commands`. With ``[mission]`` and ``[zenoh]`` tables,
+``vision run`` joins the mesh (a client of its robot's router), takes the robot's pose from telemetry
+and puts every detection in the durable outbox at ``[vision] outbox_db``; without ``[zenoh]`` it hands
+detections to the sink made by :data:`SINK_FACTORY` (``(config_doc, robot_id) -> sink``), which by
+default prints JSON lines.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import glob
 import json
+import signal
 import sys
-from collections.abc import Callable
+import threading
+import time
+from collections.abc import Callable, Iterator
 from typing import Any
 
 from sarmesh.schemas.detections import Detection3D
@@ -67,32 +73,85 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    import tomllib
-
     from sarmesh.errors import ConfigError, SarmeshError
-    from sarmesh.vision.worker import VisionWorker, config_from_dict
+    from sarmesh.vision.worker import config_from_dict
 
     try:
-        with open(args.config, "rb") as fh:
-            doc = tomllib.load(fh)
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        print(f"cannot read {args.config}: {exc}", file=sys.stderr)
-        return 2
-    try:
-        section = doc.get("vision")
-        if not isinstance(section, dict):
+        file = _load(args.config, tuple(args.set or ()))
+        section = dict(file.vision)
+        if not section:
             raise ConfigError(f"{args.config}: no [vision] table")
         if args.frames is not None:
-            section = {**section, "max_frames": args.frames}
+            section["max_frames"] = args.frames
         cfg = config_from_dict(section)
-        with VisionWorker(cfg, SINK_FACTORY(doc, cfg.robot_id)) as worker:
-            worker.run()
-            print(json.dumps(dict(worker.counts)), file=sys.stderr)
+        stop = threading.Event()
+        with _stop_on_signals(stop):
+            if file.zenoh is None:
+                return _run_local(cfg, SINK_FACTORY(file.model_dump(), cfg.robot_id), stop)
+            if file.mission is None:
+                raise ConfigError(f"{args.config}: a [zenoh] table needs a [mission] table (which mission to join)")
+            if not cfg.outbox_db:
+                raise ConfigError(f"{args.config}: [vision] outbox_db is required to publish on the mesh")
+            return _run_on_mesh(cfg, file.zenoh, file.mission.id, stop)
     except SarmeshError as exc:
         print(f"vision: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         return 130
+
+
+def _load(path: str, overrides: tuple[str, ...]) -> Any:
+    from sarmesh.vision.mesh_link import load_vision_file
+
+    return load_vision_file(path, overrides)
+
+
+@contextlib.contextmanager
+def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
+    """SIGTERM/SIGINT set ``stop`` (the worker finishes its frame and closes cleanly); handlers restored after."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+    for s in previous:
+        signal.signal(s, lambda signum, frame: stop.set())
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+def _run_local(cfg: Any, sink: Callable[[Detection3D], None], stop: threading.Event) -> int:
+    from sarmesh.vision.worker import VisionWorker
+
+    with VisionWorker(cfg, sink) as worker:
+        worker.run(stop)
+        print(json.dumps(dict(worker.counts)), file=sys.stderr)
+    return 0
+
+
+def _run_on_mesh(cfg: Any, zenoh_cfg: Any, mission: str, stop: threading.Event) -> int:
+    from sarmesh.vision.mesh_link import MeshLink
+    from sarmesh.vision.worker import VisionWorker
+
+    with MeshLink(zenoh_cfg, mission, cfg.robot_id, cfg.outbox_db, pose_max_age_s=cfg.pose_max_age_s) as link:
+        print(f"vision {cfg.robot_id}: on mission {mission}, outbox {cfg.outbox_db}", file=sys.stderr, flush=True)
+        if cfg.frame == "mission" and not link.poses.wait_first(cfg.pose_wait_s):
+            print(f"vision {cfg.robot_id}: no telemetry pose within {cfg.pose_wait_s} s", file=sys.stderr, flush=True)
+        with VisionWorker(cfg, link.sink, pose_provider=link.poses.latest) as worker:
+            worker.run(stop)
+            print(json.dumps(dict(worker.counts)), file=sys.stderr, flush=True)
+        # The stream ended: give the NCC time to acknowledge; what it does not stays on disk for the next run.
+        drained = False
+        deadline = time.monotonic() + cfg.drain_timeout_s
+        while not stop.is_set() and time.monotonic() < deadline:
+            if link.outbox.wait_pending(0, min(0.5, max(0.0, deadline - time.monotonic()))):
+                drained = True
+                break
+        pending = link.outbox.pending()
+        state = "drained" if drained else f"left {pending} pending on disk"
+        print(f"vision {cfg.robot_id}: outbox {state} (acked {link.outbox.acked})", file=sys.stderr, flush=True)
     return 0
 
 
@@ -114,4 +173,5 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     run = vsub.add_parser("run", help="run the vision worker")
     run.add_argument("--config", required=True, help="TOML file with a [vision] table")
     run.add_argument("--frames", type=int, help="stop after this many frames")
+    run.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value (repeatable)")
     run.set_defaults(func=_run)

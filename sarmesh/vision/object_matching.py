@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -18,6 +19,9 @@ from scipy.optimize import linear_sum_assignment
 from sarmesh.vision._types import F64Array
 from sarmesh.vision.calibration import StereoCalibration
 from sarmesh.vision.turning_function import TurningFunction, turning_distances
+
+if TYPE_CHECKING:
+    from sarmesh.vision.rig_geometry import RigGeometry
 
 
 @dataclass(frozen=True)
@@ -73,14 +77,22 @@ def match_objects(
     epipolar_tol_px: float = 4.0,
     depth_range_m: tuple[float, float] = (0.2, 50.0),
     max_distance: float = 0.6,
+    rig: RigGeometry | None = None,
 ) -> list[ObjectMatch]:
-    """The best one-to-one matching between left and right objects (see module doc)."""
+    """The best one-to-one matching between left and right objects (see module doc).
+
+    ``rig`` (the calibration's precomputed geometry) saves recomputing F and the inverse intrinsics.
+    """
     n, m = len(left_patterns), len(right_patterns)
     if n == 0 or m == 0:
         return []
     tm = turning_distances(left_patterns, right_patterns)
-    epi = epipolar_distances(calib, left_centroids, right_centroids)
-    depth = pair_depths(calib, left_centroids, right_centroids)
+    if rig is not None:
+        epi = rig.epipolar_all(left_centroids, right_centroids)
+        depth = rig.depths_all(left_centroids, right_centroids)
+    else:
+        epi = epipolar_distances(calib, left_centroids, right_centroids)
+        depth = pair_depths(calib, left_centroids, right_centroids)
     with np.errstate(invalid="ignore"):
         feasible = (epi <= epipolar_tol_px) & (depth >= depth_range_m[0]) & (depth <= depth_range_m[1])
     feasible &= tm.distance <= max_distance

@@ -12,6 +12,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 import numpy.typing as npt
 
@@ -21,15 +22,15 @@ from sarmesh.vision.binarization import Binarizer
 from sarmesh.vision.border_following import find_borders
 from sarmesh.vision.calibration import StereoCalibration
 from sarmesh.vision.image_checks import check_image, check_pair
-from sarmesh.vision.object_matching import ObjectMatch, epipolar_distances_paired, match_objects
-from sarmesh.vision.triangulation import covariance, triangulate
+from sarmesh.vision.object_matching import ObjectMatch, match_objects
+from sarmesh.vision.rig_geometry import RigGeometry
 from sarmesh.vision.turning_function import (
     TurningFunction,
     shift_candidates_many,
     turning_function,
     turning_functions,
 )
-from sarmesh.vision.vertex_pairing import pair_vertices
+from sarmesh.vision.vertex_pairing import pair_vertices_many
 from sarmesh.vision.wide_hull import PolygonalBorder, polygonize_borders
 
 #: Stage names in the order of the paper's Table 1.
@@ -125,6 +126,21 @@ def _along_many(polygons: Sequence[F64Array], lams: Sequence[F64Array], at: F64A
     return np.stack([np.interp(at, knots, np.concatenate(xs)), np.interp(at, knots, np.concatenate(ys))], 1)
 
 
+@dataclass(frozen=True)
+class _Segmented:
+    """One image after binarization and border following: whole objects' borders and their statistics."""
+
+    borders: list[I32Array]
+    areas: F64Array
+    centroids: F64Array
+    mins: npt.NDArray[np.int32]
+    maxs: npt.NDArray[np.int32]
+
+
+def _no_objects() -> _Segmented:
+    return _Segmented([], np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2), np.int32), np.zeros((0, 2), np.int32))
+
+
 def _empty_objects() -> ImageObjects:
     return ImageObjects([], [], np.zeros((0, 2)), np.zeros(0), np.zeros((0, 4), np.int64))
 
@@ -136,6 +152,7 @@ class StereoPipeline:
         self.calib = calib
         self.binarizer = binarizer
         self.config = config or StereoConfig()
+        self.rig = RigGeometry(calib)
         self._masks: dict[int, U8Array] = {}
 
     # -- one image ------------------------------------------------------------------------------
@@ -144,6 +161,15 @@ class StereoPipeline:
         self, image: AnyArray, *, roi: Roi | None = None, side: int = 0, timings: dict[str, float] | None = None
     ) -> ImageObjects:
         """Binarize, follow borders, polygonize and compute patterns for one image (or its ``roi``)."""
+        seg = self._segment(image, roi, side, timings)
+        t0 = time.perf_counter()
+        (out,) = self._shapes([seg])
+        if timings is not None:
+            timings[f"patterns_{'left' if side == 0 else 'right'}"] = time.perf_counter() - t0
+        return out
+
+    def _segment(self, image: AnyArray, roi: Roi | None, side: int, timings: dict[str, float] | None) -> _Segmented:
+        """Binarize and follow the borders of one image; keep whole objects of at least ``min_area_px``."""
         cfg = self.config
         image = check_image(image, channels=(1, 3))
         h, w = image.shape[:2]
@@ -152,49 +178,77 @@ class StereoPipeline:
             x0, y0, rw, rh = (max(0, int(v)) for v in roi)
             x1, y1 = min(w, x0 + rw), min(h, y0 + rh)
             if x1 - x0 < 3 or y1 - y0 < 3:
-                return _empty_objects()
+                return _no_objects()
             image = image[y0:y1, x0:x1]
         t0 = time.perf_counter()
         mask = self._mask_buffer(side, image.shape[:2])
         mask = self.binarizer(image, out=mask)
         t1 = time.perf_counter()
         borders = find_borders(mask, nested=False)
-        if borders:
-            areas, centroids = _shoelace(borders)
-            mins = np.stack([b.min(0) for b in borders])
-            maxs = np.stack([b.max(0) for b in borders])
-            hh, ww = mask.shape
+        seg = _no_objects()
+        hh, ww = mask.shape
+        # n chain pixels enclose at most n²/(2π) px² (isoperimetric bound, steps <= √2 px): shorter
+        # borders cannot reach min_area and are dropped before any per-border work.
+        min_len = int(np.sqrt(2 * np.pi * cfg.min_area_px))
+        kept, stats = [], []
+        for bd in borders:
+            if len(bd) < min_len:
+                continue
+            x, y, bw, bh = cv2.boundingRect(bd)
             # Objects cut by the frame edge look different in the two views: skip them.
-            inside = (mins[:, 0] > 0) & (mins[:, 1] > 0) & (maxs[:, 0] < ww - 1) & (maxs[:, 1] < hh - 1)
-            keep = np.nonzero((areas >= cfg.min_area_px) & inside)[0]
-            borders = [borders[k] for k in keep.tolist()]
-            areas, centroids, mins, maxs = areas[keep], centroids[keep], mins[keep], maxs[keep]
-        t2 = time.perf_counter()
-        if not borders:
-            if timings is not None:
-                self._record(timings, side, t1 - t0, t2 - t1, time.perf_counter() - t2)
-            return _empty_objects()
-        offset = np.array([x0, y0], np.int32)
-        if roi is not None:
-            borders = [b + offset for b in borders]
-            centroids = centroids + offset
-            mins, maxs = mins + offset, maxs + offset
-        polygons = polygonize_borders(borders, cfg.eps_px)
-        patterns, kept = [], []
-        for k, (poly, pat) in enumerate(zip(polygons, turning_functions([p.refined for p in polygons]), strict=True)):
-            pattern = pat
-            if pattern is None:
-                try:
-                    pattern = turning_function(poly.vertices)
-                except VisionError:
-                    continue  # a sliver with fewer than three distinct vertices
-            patterns.append(pattern)
-            kept.append(k)
-        t3 = time.perf_counter()
+            if x <= 0 or y <= 0 or x + bw >= ww or y + bh >= hh:
+                continue
+            m = cv2.moments(bd)
+            if m["m00"] < cfg.min_area_px:
+                continue
+            kept.append(bd)
+            stats.append((m["m00"], m["m10"] / m["m00"], m["m01"] / m["m00"], x, y, x + bw - 1, y + bh - 1))
+        if kept:
+            st = np.array(stats)
+            mins = st[:, 3:5].astype(np.int32)
+            maxs = st[:, 5:7].astype(np.int32)
+            seg = _Segmented(kept, st[:, 0], st[:, 1:3], mins, maxs)
+            if roi is not None:
+                offset = np.array([x0, y0], np.int32)
+                seg = _Segmented(
+                    [b + offset for b in kept], seg.areas, seg.centroids + offset, mins + offset, maxs + offset
+                )
         if timings is not None:
-            self._record(timings, side, t1 - t0, t2 - t1, t3 - t2)
-        boxes = np.hstack([mins, maxs - mins + 1]).astype(np.int64)
-        return ImageObjects([polygons[k] for k in kept], patterns, centroids[kept], areas[kept], boxes[kept])
+            name = "left" if side == 0 else "right"
+            timings[f"segment_{name}"] = t1 - t0
+            timings[f"borders_{name}"] = time.perf_counter() - t1
+        return seg
+
+    def _shapes(self, segs: Sequence[_Segmented]) -> list[ImageObjects]:
+        """Polygons and patterns of the borders of several images, in one vectorised pass over all of them."""
+        all_borders = [b for s in segs for b in s.borders]
+        if not all_borders:
+            return [_empty_objects() for _ in segs]
+        polygons = polygonize_borders(all_borders, self.config.eps_px)
+        patterns = turning_functions([p.refined for p in polygons])
+        out = []
+        start = 0
+        for s in segs:
+            n = len(s.borders)
+            polys, pats = polygons[start : start + n], patterns[start : start + n]
+            start += n
+            kept_pats: list[TurningFunction] = []
+            kept = []
+            for k, (poly, pat) in enumerate(zip(polys, pats, strict=True)):
+                pattern = pat
+                if pattern is None:
+                    try:
+                        pattern = turning_function(poly.vertices)
+                    except VisionError:
+                        continue  # a sliver with fewer than three distinct vertices
+                kept_pats.append(pattern)
+                kept.append(k)
+            if not kept:
+                out.append(_empty_objects())
+                continue
+            boxes = np.hstack([s.mins, s.maxs - s.mins + 1]).astype(np.int64)
+            out.append(ImageObjects([polys[k] for k in kept], kept_pats, s.centroids[kept], s.areas[kept], boxes[kept]))
+        return out
 
     def _mask_buffer(self, side: int, shape: tuple[int, ...]) -> U8Array:
         buf = self._masks.get(side)
@@ -202,13 +256,6 @@ class StereoPipeline:
             buf = np.empty(shape, np.uint8)
             self._masks[side] = buf
         return buf
-
-    @staticmethod
-    def _record(timings: dict[str, float], side: int, seg: float, bord: float, pat: float) -> None:
-        name = "left" if side == 0 else "right"
-        timings[f"segment_{name}"] = seg
-        timings[f"borders_{name}"] = bord
-        timings[f"patterns_{name}"] = pat
 
     # -- the pair -------------------------------------------------------------------------------
 
@@ -223,14 +270,23 @@ class StereoPipeline:
                 f"{self.calib.left.width}x{self.calib.left.height}"
             )
         timings: dict[str, float] = {}
-        a = self.describe(left, roi=roi_left, side=0, timings=timings)
-        b = self.describe(right, roi=roi_right, side=1, timings=timings)
+        sa = self._segment(left, roi_left, 0, timings)
+        sb = self._segment(right, roi_right, 1, timings)
+        t0 = time.perf_counter()
+        a, b = self._shapes([sa, sb])
+        t_shapes = time.perf_counter() - t0
+        # Both images' patterns come from one batch; each side is charged by its share of border pixels.
+        na = sum(len(x) for x in sa.borders)
+        nb = sum(len(x) for x in sb.borders)
+        share = na / (na + nb) if na + nb else 0.5
+        timings["patterns_left"] = t_shapes * share
+        timings["patterns_right"] = t_shapes * (1.0 - share)
         t0 = time.perf_counter()
         cfg = self.config
         matches = match_objects(
             self.calib, a.patterns, b.patterns, a.centroids, b.centroids,
             epipolar_tol_px=cfg.epipolar_tol_px, depth_range_m=cfg.depth_range_m,
-            max_distance=cfg.max_shape_distance,
+            max_distance=cfg.max_shape_distance, rig=self.rig,
         )  # fmt: skip
         t1 = time.perf_counter()
         paired = self._pair_all(a, b, matches)
@@ -264,17 +320,16 @@ class StereoPipeline:
         qa = (k_idx[:, None] + (probe[None, :] + shifts[:, None]) % 1.0).reshape(-1)
         uv_b = _along_many(vbs, [p.lam for p in pbs], qb)
         uv_a = _along_many(vas, [p.lam for p in pas], qa)
-        err = np.median(epipolar_distances_paired(self.calib, uv_a, uv_b).reshape(-1, n_probe), axis=1)
-        out = []
+        err = np.median(self.rig.epipolar_paired(uv_a, uv_b).reshape(-1, n_probe), axis=1)
         order = np.lexsort((err, k_idx))
         first = order[np.searchsorted(k_idx[order], np.arange(len(matches)))]
-        for k, m in enumerate(matches):
-            c = int(first[k])
-            pairs = pair_vertices(
-                pas[k], pbs[k], float(shifts[c]), float(offsets[c]), tol_arc=cfg.tol_arc, tol_turn=cfg.tol_turn
-            )
-            out.append((m, pairs, vas[k][pairs[:, 0]], vbs[k][pairs[:, 1]]))
-        return out
+        all_pairs = pair_vertices_many(
+            pas, pbs, shifts[first], offsets[first], tol_arc=cfg.tol_arc, tol_turn=cfg.tol_turn
+        )
+        return [
+            (m, pairs, vas[k][pairs[:, 0]], vbs[k][pairs[:, 1]])
+            for k, (m, pairs) in enumerate(zip(matches, all_pairs, strict=True))
+        ]
 
     def _triangulate(
         self,
@@ -285,18 +340,17 @@ class StereoPipeline:
         if not paired:
             return []
         cfg = self.config
-        calib = self.calib
         ca = np.stack([a.centroids[m.left] for m, *_ in paired])
         cb = np.stack([b.centroids[m.right] for m, *_ in paired])
         counts = [len(p[1]) for p in paired]
         all_a = np.concatenate([p[2] for p in paired]) if sum(counts) else np.zeros((0, 2))
         all_b = np.concatenate([p[3] for p in paired]) if sum(counts) else np.zeros((0, 2))
         # Centroids and vertices in one batch: the per-call overhead dominates at this size.
-        both = triangulate(calib.left, calib.right, np.vstack([ca, all_a]), np.vstack([cb, all_b]))
+        both = self.rig.triangulate(np.vstack([ca, all_a]), np.vstack([cb, all_b]))
         centres, pts = both[: len(ca)], both[len(ca) :]
-        covs = covariance(calib.left, calib.right, centres, cfg.sigma_px)
+        covs = self.rig.covariance(centres, cfg.sigma_px)
         # Reject pairs off the epipolar line or far from the object's depth (a wrong vertex pairing).
-        epi = epipolar_distances_paired(calib, all_a, all_b)
+        epi = self.rig.epipolar_paired(all_a, all_b)
         owner_depth = np.repeat(centres[:, 2], counts)
         good = (epi <= cfg.pair_epipolar_tol_px) & (np.abs(pts[:, 2] - owner_depth) <= cfg.pair_depth_tol * owner_depth)
         out = []

@@ -245,9 +245,12 @@ def shift_candidates_many(
     is_min &= d <= (best + slack + 0.5 * best)[:, None]
     # Keep each pair's global minimum even on a perfectly flat curve.
     is_min[np.arange(len(d)), d.argmin(axis=1)] = True
-    rank = np.argsort(np.argsort(np.where(is_min, d, np.inf), axis=1), axis=1)
-    is_min &= rank < max_candidates
     k, s = np.nonzero(is_min)
+    # At most max_candidates per pair, the lowest first: rank the few minima within each pair.
+    by_d = np.lexsort((d[k, s], k))
+    rank = np.arange(len(by_d)) - np.searchsorted(k[by_d], k[by_d])
+    keep = np.sort(by_d[rank < max_candidates])
+    k, s = k[keep], s[keep]
     dm, d0, dp = d[k, (s - 1) % n], d[k, s], d[k, (s + 1) % n]
     curv = dm - 2 * d0 + dp
     frac = np.clip(np.where(curv > 1e-12, 0.5 * (dm - dp) / np.where(curv > 1e-12, curv, 1.0), 0.0), -0.5, 0.5)

@@ -103,11 +103,16 @@ def polygonize_exact(border: I32Array, eps: float = 4.0) -> PolygonalBorder:
     return _finish(np.asarray(border, np.int32).reshape(-1, 2), idx, eps)
 
 
-def _runs(points: F64Array, offsets: I64Array, lengths: I64Array, width: float, max_run: int) -> I64Array:
-    """For every thinned point, how many points ahead (1..max_run) its run may reach within ``width``."""
+def _runs(
+    points: F64Array, offsets: I64Array, lengths: I64Array, width: float, max_run: int, which: I64Array | None = None
+) -> I64Array:
+    """For every thinned point (or those in ``which``), how many points ahead (1..max_run) its run may
+    reach within ``width``."""
     m = len(points)
     contour = np.repeat(np.arange(len(lengths)), lengths)
     pos = np.arange(m) - offsets[contour]
+    if which is not None:
+        contour, pos = contour[which], pos[which]
     clen = lengths[contour]
     k = np.arange(max_run + 1)
     J = offsets[contour][:, None] + (pos[:, None] + k[None, :]) % clen[:, None]
@@ -181,7 +186,15 @@ def polygonize_borders(
     lengths = np.array([len(t) for t in thin_idx], np.int64)
     offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
     points = np.concatenate([b[t] for b, t in zip(borders, thin_idx, strict=True)]).astype(np.float64)
-    reach = _runs(points, offsets, lengths, eps - delta, max_run).tolist()
+    # Runs rarely span more than a few thinned points: test short runs for all points, and the full
+    # length only for the points whose short test saturated (the same answer, far smaller arrays).
+    short = min(max_run, 6)
+    reach_arr = _runs(points, offsets, lengths, eps - delta, short)
+    if max_run > short:
+        sat = np.nonzero(reach_arr == short)[0]
+        if len(sat):
+            reach_arr[sat] = _runs(points, offsets, lengths, eps - delta, max_run, sat)
+    reach = reach_arr.tolist()
     chosen_idx = []
     for t, off, n in zip(thin_idx, offsets.tolist(), lengths.tolist(), strict=True):
         chosen = [0]
@@ -218,14 +231,15 @@ def refine_vertices_many(borders: Sequence[I32Array], indices: Sequence[I64Array
     nb = np.array([len(b) for b in borders], np.int64)
     nv = np.array([len(i) for i in indices], np.int64)
     # Each border twice in a row, so an edge that wraps past the start is one contiguous run.
-    doubled = np.concatenate([np.vstack([b, b]) for b in borders]).astype(np.float64)
+    doubled = np.concatenate([x for b in borders for x in (b, b)]).astype(np.float64)
     doff = np.concatenate([[0], np.cumsum(2 * nb)[:-1]])
-    c = np.zeros((len(doubled) + 1, 5))
-    np.cumsum(doubled[:, 0], out=c[1:, 0])
-    np.cumsum(doubled[:, 1], out=c[1:, 1])
-    np.cumsum(doubled[:, 0] ** 2, out=c[1:, 2])
-    np.cumsum(doubled[:, 0] * doubled[:, 1], out=c[1:, 3])
-    np.cumsum(doubled[:, 1] ** 2, out=c[1:, 4])
+    # Prefix sums of x, y, x², xy, y² in one pass: any run's line fit is then a difference of two rows.
+    c = np.empty((len(doubled) + 1, 5))
+    c[0] = 0.0
+    c[1:, :2] = doubled
+    np.multiply(doubled[:, :1], doubled, out=c[1:, 2:4])
+    np.multiply(doubled[:, 1], doubled[:, 1], out=c[1:, 4])
+    np.cumsum(c, axis=0, out=c)
     owner = np.repeat(np.arange(len(borders)), nv)
     voff = np.concatenate([[0], np.cumsum(nv)[:-1]])
     idx = np.concatenate(indices).astype(np.int64)

@@ -62,6 +62,14 @@ class WorkerConfig:
     max_frames: int = 0
     eps_px: float = 4.0
     min_area_px: float = 60.0
+    #: On the mesh (a ``[zenoh]`` table): the SQLite file of the durable detection outbox (required there).
+    outbox_db: str | None = None
+    #: On the mesh: how long to wait for the robot's first telemetry pose before the first frame (s).
+    pose_wait_s: float = 10.0
+    #: A pose older than this (s, by receipt) is not used: detections then stay in the camera frame.
+    pose_max_age_s: float = 2.0
+    #: On the mesh, after the stream ends: how long to wait for the NCC to acknowledge what is pending (s).
+    drain_timeout_s: float = 30.0
 
 
 def config_from_dict(doc: dict[str, object]) -> WorkerConfig:
@@ -90,6 +98,10 @@ def config_from_dict(doc: dict[str, object]) -> WorkerConfig:
         raise ConfigError(f"[vision]: unknown detectors {bad} (choose from {DETECTORS})")
     if "marker" in cfg.detectors and cfg.marker is None:
         raise ConfigError("[vision]: the marker detector needs a [vision.marker] table")
+    for name in ("pose_wait_s", "pose_max_age_s", "drain_timeout_s"):
+        value = getattr(cfg, name)
+        if not isinstance(value, int | float) or isinstance(value, bool) or not 0 <= value <= 3600:
+            raise ConfigError(f"[vision]: {name} must be a number of seconds in [0, 3600], got {value!r}")
     if cfg.frame not in ("mission", "camera"):
         raise ConfigError(f"[vision]: frame must be 'mission' or 'camera', got {cfg.frame!r}")
     return cfg

@@ -1,0 +1,142 @@
+"""A calibrated rig's constants, computed once, and the lean batched geometry of the per-frame hot path.
+
+:class:`RigGeometry` holds F, the inverse intrinsics, rotations and centres of both cameras, so a frame
+pays for none of them again; its methods compute the same quantities as
+:func:`~sarmesh.vision.object_matching.epipolar_distances`,
+:func:`~sarmesh.vision.triangulation.triangulate` (the paper's eq. 7) and
+:func:`~sarmesh.vision.triangulation.covariance`, with fewer temporaries. Distorted cameras
+undistort through OpenCV exactly like :meth:`PinholeCamera.normalised`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sarmesh.errors import VisionError
+from sarmesh.vision._types import F64Array
+from sarmesh.vision.calibration import StereoCalibration
+from sarmesh.vision.camera import PinholeCamera
+
+
+def _adjugate_inverse(M: F64Array) -> tuple[F64Array, F64Array]:
+    """Inverses of symmetric 3x3 matrices (N, 3, 3) by the adjugate, and their determinants (N,)."""
+    a, b, c = M[:, 0, 0], M[:, 0, 1], M[:, 0, 2]
+    d, e, f = M[:, 1, 1], M[:, 1, 2], M[:, 2, 2]
+    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * A + b * B + c * C
+    inv = np.empty_like(M)
+    inv[:, 0, 0], inv[:, 0, 1], inv[:, 0, 2] = A, B, C
+    inv[:, 1, 0], inv[:, 1, 1], inv[:, 1, 2] = B, D, E
+    inv[:, 2, 0], inv[:, 2, 1], inv[:, 2, 2] = C, E, F
+    return inv, det
+
+
+class _View:
+    def __init__(self, cam: PinholeCamera) -> None:
+        self.cam = cam
+        self.R = np.asarray(cam.R, np.float64)
+        self.t = np.asarray(cam.t, np.float64)
+        self.centre = cam.centre_m
+        self.kinv_t = np.linalg.inv(cam.K[:2, :2]).T
+        self.pp = cam.K[:2, 2].copy()
+        self.fx, self.fy = float(cam.K[0, 0]), float(cam.K[1, 1])
+        self.distorted = cam.has_distortion
+
+    def normalised(self, uv: F64Array) -> F64Array:
+        if self.distorted:
+            return self.cam.normalised(uv)
+        return np.asarray((uv - self.pp) @ self.kinv_t, np.float64)
+
+
+class RigGeometry:
+    """Precomputed geometry of one :class:`StereoCalibration`."""
+
+    def __init__(self, calib: StereoCalibration) -> None:
+        self.calib = calib
+        self.F = calib.F
+        self.F_T = np.ascontiguousarray(self.F.T)
+        self.views = (_View(calib.left), _View(calib.right))
+        # Eq. 7's normal equations are quadratic in each view's (U, V): with features
+        # [1, U_L, V_L, U_L², V_L², U_R, V_R, U_R², V_R²], AᵀA (9 entries) and AᵀB (3) are one matmul.
+        tri = np.zeros((9, 12))
+        # The covariance's JᵀJ likewise, with features [wx, wx·x, wx·x², wy, wy·y, wy·y²] per view
+        # (x, y normalised camera coordinates of the point, wx = (fx/z)², wy = (fy/z)²).
+        cov = np.zeros((12, 9))
+        for v, view in enumerate(self.views):
+            r1, r2, r3 = view.R
+            s1, s2, s3 = view.R @ view.centre
+            o = 1 + 4 * v
+            tri[0] += np.concatenate([(np.outer(r1, r1) + np.outer(r2, r2)).ravel(), r1 * s1 + r2 * s2])
+            tri[o] += np.concatenate([-(np.outer(r1, r3) + np.outer(r3, r1)).ravel(), -(r3 * s1 + r1 * s3)])
+            tri[o + 1] += np.concatenate([-(np.outer(r2, r3) + np.outer(r3, r2)).ravel(), -(r3 * s2 + r2 * s3)])
+            tri[o + 2] += np.concatenate([np.outer(r3, r3).ravel(), r3 * s3])
+            tri[o + 3] += np.concatenate([np.outer(r3, r3).ravel(), r3 * s3])
+            c = 6 * v
+            cov[c] = np.outer(r1, r1).ravel()
+            cov[c + 1] = -(np.outer(r1, r3) + np.outer(r3, r1)).ravel()
+            cov[c + 2] = np.outer(r3, r3).ravel()
+            cov[c + 3] = np.outer(r2, r2).ravel()
+            cov[c + 4] = -(np.outer(r2, r3) + np.outer(r3, r2)).ravel()
+            cov[c + 5] = np.outer(r3, r3).ravel()
+        self._tri = tri
+        self._cov = cov
+
+    def epipolar_all(self, uv_left: F64Array, uv_right: F64Array) -> F64Array:
+        """Distance (px) of every right point to every left point's epipolar line, (n, m)."""
+        lines = uv_left @ self.F_T[:2] + self.F_T[2]
+        num = np.abs(lines[:, :2] @ uv_right.T + lines[:, 2:])
+        return np.asarray(num / np.hypot(lines[:, 0], lines[:, 1])[:, None], np.float64)
+
+    def epipolar_paired(self, uv_left: F64Array, uv_right: F64Array) -> F64Array:
+        """Distance (px) of each right point to its own left point's epipolar line, (n,)."""
+        lines = uv_left @ self.F_T[:2] + self.F_T[2]
+        num = np.abs(np.einsum("ij,ij->i", lines[:, :2], uv_right) + lines[:, 2])
+        return np.asarray(num / np.hypot(lines[:, 0], lines[:, 1]), np.float64)
+
+    def triangulate(self, uv_left: F64Array, uv_right: F64Array, *, strict: bool = True) -> F64Array:
+        """Points (N, 3) (m, left frame) by eq. 7, M = (AᵀA)⁻¹AᵀB; inputs must be finite (N, 2).
+
+        ``strict`` raises :class:`VisionError` on a degenerate system; otherwise its row is NaN.
+        """
+        n = len(uv_left)
+        feats = np.empty((n, 9))
+        feats[:, 0] = 1.0
+        feats[:, 1:3] = self.views[0].normalised(uv_left)
+        feats[:, 5:7] = self.views[1].normalised(uv_right)
+        np.multiply(feats[:, 1:3], feats[:, 1:3], out=feats[:, 3:5])
+        np.multiply(feats[:, 5:7], feats[:, 5:7], out=feats[:, 7:9])
+        normal = feats @ self._tri  # (n, 12): AᵀA row-major, then AᵀB
+        AtA = normal[:, :9].reshape(n, 3, 3)
+        inv, det = _adjugate_inverse(AtA)
+        scale = np.abs(normal[:, :9]).max(axis=1) ** 3
+        bad = np.abs(det) <= 1e-12 * scale
+        if bad.any():
+            if strict:
+                raise VisionError("degenerate triangulation (rays parallel: zero baseline or points at infinity)")
+            det = np.where(bad, np.nan, det)
+        return np.asarray(np.einsum("nij,nj->ni", inv, normal[:, 9:]) / det[:, None], np.float64)
+
+    def depths_all(self, uv_left: F64Array, uv_right: F64Array) -> F64Array:
+        """Left-camera depth (m) of every (left, right) combination, (n, m); NaN where degenerate."""
+        n, m = len(uv_left), len(uv_right)
+        X = self.triangulate(np.repeat(uv_left, m, axis=0), np.tile(uv_right, (n, 1)), strict=False)
+        return np.asarray(X[:, 2].reshape(n, m), np.float64)
+
+    def covariance(self, points_m: F64Array, sigma_px: float) -> F64Array:
+        """First-order covariances (N, 3, 3) (m²), as :func:`~sarmesh.vision.triangulation.covariance`."""
+        X = points_m
+        feats = np.empty((len(X), 12))
+        for v, view in enumerate(self.views):
+            c = X @ view.R.T + view.t
+            z = c[:, 2]
+            if np.any(z <= 0):
+                raise VisionError("cannot compute covariance for a point behind a camera")
+            x, y = c[:, 0] / z, c[:, 1] / z
+            wx, wy = (view.fx / z) ** 2, (view.fy / z) ** 2
+            o = 6 * v
+            feats[:, o], feats[:, o + 1], feats[:, o + 2] = wx, wx * x, wx * x * x
+            feats[:, o + 3], feats[:, o + 4], feats[:, o + 5] = wy, wy * y, wy * y * y
+        JtJ = (feats @ self._cov).reshape(-1, 3, 3)
+        inv, det = _adjugate_inverse(JtJ)
+        return np.asarray(inv * (sigma_px**2 / det)[:, None, None], np.float64)
