@@ -8,7 +8,9 @@ from __future__ import annotations
 import math
 import threading
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import Literal
 
 import pytest
 
@@ -16,19 +18,25 @@ from sarmesh.agents.common.control.coverage import coverage_fraction
 from sarmesh.agents.common.runtime import AgentConfig
 from sarmesh.agents.segway.agent import SegwayAgent
 from sarmesh.errors import ConfigError, TaskCanceledError, TaskRejectedError
+from sarmesh.middleware import keys
 from sarmesh.middleware.registry import Registry, RobotEntry
 from sarmesh.middleware.safety import EStopBroadcaster, TeleopPublisher
 from sarmesh.middleware.session import Session
-from sarmesh.middleware.tasks import TaskClient
+from sarmesh.middleware.tasks import TaskClient, now_ms
 from sarmesh.middleware.telemetry import subscribe_telemetry
 from sarmesh.procs import ProcessGroup, agent_toml, endpoint, free_port
 from sarmesh.schemas import GotoParams, Mode, TaskState, Telemetry
+from sarmesh.schemas.detections import Detection3D
 from sarmesh.schemas.geometry import GridSpec
+from sarmesh.schemas.ncc import MapLayerSnapshot
+from sarmesh.schemas.robot import Health
 from sarmesh.schemas.tasks import SurveyParams
+from tests.agents.segway.simproc import SimProcess
 
 pytestmark = pytest.mark.integration
 
 ROBOT = "segway-1"
+Frame = Literal["mission", "camera"]
 AGENT_SECTION = """
 [agent]
 turn_counts_per_radps = 446.9
@@ -67,12 +75,14 @@ class Rig:
         return entry.telemetry
 
 
-@pytest.fixture
-def rig(procs: ProcessGroup, mission: str, session_factory: Callable[..., Session]) -> Iterator[Rig]:
+@contextmanager
+def start_rig(
+    procs: ProcessGroup, mission: str, session_factory: Callable[..., Session], backend: str = "sim://"
+) -> Iterator[Rig]:
     port = free_port()
     cfg = procs.write(
         "segway.toml",
-        agent_toml(mission, ROBOT, endpoint(port), [], robot_type="segway", backend="sim://", extra=AGENT_SECTION),
+        agent_toml(mission, ROBOT, endpoint(port), [], robot_type="segway", backend=backend, extra=AGENT_SECTION),
     )
     child = procs.start(ROBOT, ["agent", "--config", str(cfg)])
     child.wait_for("up on", 30.0)
@@ -93,6 +103,12 @@ def rig(procs: ProcessGroup, mission: str, session_factory: Callable[..., Sessio
         registry.close()
 
 
+@pytest.fixture
+def rig(procs: ProcessGroup, mission: str, session_factory: Callable[..., Session]) -> Iterator[Rig]:
+    with start_rig(procs, mission, session_factory) as r:
+        yield r
+
+
 def test_advertises_config_limits_and_rejects_goals_outside_them(rig: Rig) -> None:
     entry = rig.registry.get(ROBOT)
     assert entry is not None
@@ -104,6 +120,9 @@ def test_advertises_config_limits_and_rejects_goals_outside_them(rig: Rig) -> No
         rig.client.submit(ROBOT, GotoParams(x_m=1.0, y_m=0.0, speed_mps=2.0))
     with pytest.raises(TaskRejectedError, match="below min_tolerance_m 0.05"):
         rig.client.submit(ROBOT, GotoParams(x_m=1.0, y_m=0.0, tolerance_m=0.01))
+    square = GridSpec(origin_x_m=0.0, origin_y_m=0.0, cell_size_m=1.0, width=1, height=1)
+    with pytest.raises(TaskRejectedError, match="speed 1.5 m/s exceeds survey speed_mps 1"):
+        rig.client.submit(ROBOT, SurveyParams(grid=square, cells=((0, 0),), sweep_width_m=1.0, speed_mps=1.5))
     t = rig.wait_telemetry(lambda t: True)
     assert still(t) and math.hypot(t.pose.x_m, t.pose.y_m) < 0.01
 
@@ -132,7 +151,7 @@ def test_survey_covers_a_free_rectangle(rig: Rig) -> None:
         track = list(rig.track)
     # The track as seen in 10 Hz telemetry: a sampled polyline, so a little below the planned path's.
     frac = coverage_fraction(track, 1.0, [(0.5, -1.0), (3.5, -1.0), (3.5, 1.0), (0.5, 1.0)])
-    assert frac >= 0.95, frac
+    assert frac >= 0.98, frac
 
 
 def test_deadman_stops_after_teleop_stops(rig: Rig) -> None:
@@ -195,3 +214,81 @@ def test_unknown_backend_scheme_is_a_config_error() -> None:
     cfg = AgentConfig.model_validate({"robot": {"id": ROBOT, "type": "segway", "backend": "mavlink://x"}})
     with pytest.raises(ConfigError, match="scheme must be one of"):
         SegwayAgent.from_config(cfg)
+
+
+def obstacle(robot: str, ident: str, x: float, y: float, frame: Frame = "mission") -> Detection3D:
+    return Detection3D(
+        detection_id=ident,
+        robot_id=robot,
+        seq=0,
+        stamp_ms=now_ms(),
+        kind="obstacle",
+        label="rubble",
+        confidence=0.9,
+        frame=frame,
+        position_m=(x, y, 0.0),
+        covariance_m2=(0.01, 0.0, 0.0, 0.0, 0.01, 0.0, 0.0, 0.0, 0.01),
+        sensor="camera.stereo",
+    )
+
+
+def clearance_to_box(p: tuple[float, float], lo: tuple[float, float], hi: tuple[float, float]) -> float:
+    dx = max(lo[0] - p[0], 0.0, p[0] - hi[0])
+    dy = max(lo[1] - p[1], 0.0, p[1] - hi[1])
+    return math.hypot(dx, dy)
+
+
+def test_goes_around_obstacles_from_vision_and_the_map(rig: Rig, mission: str) -> None:
+    # Robot radius 0.40 + margin 0.15: the centre must stay 0.55 m from every obstacle.
+    margin = 0.55
+    rock = (1.2, 0.05)
+    box_lo, box_hi = (2.6, -0.2), (2.8, 0.0)  # one occupied 0.2 m cell of the NCC's occupancy layer
+    goal = (4.0, 0.0)
+    rig.session.put(keys.detections(mission, "vision-1", "obstacle"), obstacle("vision-1", "d1", *rock))
+    # Garbage and out-of-frame input is ignored: a camera-frame "obstacle" on the goal would block it.
+    rig.session.put(keys.detections(mission, "vision-1", "obstacle"), obstacle("vision-1", "d2", *goal, "camera"))
+    rig.session.zenoh.put(keys.map_layer(mission, "occupancy"), b"\x93garbage")
+    grid = GridSpec(origin_x_m=2.0, origin_y_m=-1.0, cell_size_m=0.2, width=10, height=10)
+    cells = bytearray(100)
+    cells[4 * 10 + 3] = 100  # row 4, col 3: [2.6, 2.8] x [-0.2, 0.0]
+    snap = MapLayerSnapshot(layer="occupancy", version=1, stamp_ms=now_ms(), grid=grid, dtype="int8", data=bytes(cells))
+    rig.session.put(keys.map_layer(mission, "occupancy"), snap)
+    with rig.client.submit(ROBOT, GotoParams(x_m=goal[0], y_m=goal[1], tolerance_m=0.1), timeout_s=40) as h:
+        final = h.wait(45)
+    assert final.state == TaskState.SUCCEEDED, final
+    t = rig.wait_telemetry(lambda t: still(t) and t.mode == Mode.IDLE)
+    assert math.hypot(t.pose.x_m - goal[0], t.pose.y_m - goal[1]) <= 0.1, t.pose
+    with rig.lock:
+        track = list(rig.track)
+    assert max(abs(y) for _, y in track) > 0.4, "never left the straight line: obstacles were not seen"
+    assert min(math.dist(p, rock) for p in track) >= margin, min(math.dist(p, rock) for p in track)
+    assert min(clearance_to_box(p, box_lo, box_hi) for p in track) >= margin
+
+
+@pytest.fixture
+def sim() -> Iterator[SimProcess]:
+    proc = SimProcess()
+    try:
+        yield proc
+    finally:
+        proc.close()
+
+
+def test_recovers_after_a_bus_off(
+    sim: SimProcess, procs: ProcessGroup, mission: str, session_factory: Callable[..., Session]
+) -> None:
+    with start_rig(procs, mission, session_factory, backend=sim.url()) as rig:
+        rig.wait_telemetry(lambda t: t.link_ok and t.faults == ())
+        assert sim.control("busoff can0")["bus_off_clients"] == 1
+        fault = rig.wait_telemetry(lambda t: "link.bus_off" in t.faults)
+        assert fault.health != Health.OK
+        rig.wait_telemetry(lambda t: t.link_ok and t.faults == () and t.health == Health.OK)
+        start = rig.wait_telemetry(still)
+        goal = (start.pose.x_m + 1.0, start.pose.y_m + 0.5)
+        with rig.client.submit(ROBOT, GotoParams(x_m=goal[0], y_m=goal[1], tolerance_m=0.1), timeout_s=30) as h:
+            assert h.wait(35).state == TaskState.SUCCEEDED
+        t = rig.wait_telemetry(lambda t: still(t) and t.mode == Mode.IDLE)
+        assert math.hypot(t.pose.x_m - goal[0], t.pose.y_m - goal[1]) <= 0.1, t.pose
+        # Odometry carried on across the reopen (software offset): the simulator's ground truth agrees.
+        truth = sim.control("state")["can0"]
+        assert math.hypot(truth["x_m"] - goal[0], truth["y_m"] - goal[1]) <= 0.15, truth

@@ -14,23 +14,34 @@ import logging
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import Field, ValidationError, model_validator
 
+from sarmesh.agents.common.control.avoidance import ObstacleMap
 from sarmesh.agents.common.control.boustrophedon import Grid, boustrophedon_cells, boustrophedon_polygon
 from sarmesh.agents.common.control.coverage import cells_covered
 from sarmesh.agents.common.control.navigator import Navigator, NavState
+from sarmesh.agents.common.control.obstacle_feed import FeedConfig, ObstacleFeed
 from sarmesh.agents.common.control.odometry import DifferentialOdometry
 from sarmesh.agents.common.control.pose import Point, Pose2D
 from sarmesh.agents.common.control.pure_pursuit import PursuitLimits
 from sarmesh.agents.common.runtime import AgentConfig, RobotAgent, RobotState
-from sarmesh.errors import ConfigError, LinkError, PlanningError, SarmeshError, TaskFailedError
+from sarmesh.errors import (
+    CommandRejectedError,
+    ConfigError,
+    LinkError,
+    PlanningError,
+    SarmeshError,
+    TaskFailedError,
+)
 from sarmesh.middleware import backends
 from sarmesh.middleware.capabilities import CapabilityImpl, EStop, Goto, ReturnHome, Survey, Velocity
 from sarmesh.middleware.config import Section
+from sarmesh.middleware.session import Session
 from sarmesh.middleware.tasks import TaskContext
 from sarmesh.schemas.geometry import Cell, Pose, Twist
 from sarmesh.schemas.robot import (
@@ -41,7 +52,7 @@ from sarmesh.schemas.robot import (
     SurveyCapability,
     VelocityCapability,
 )
-from sarmesh.schemas.tasks import GotoParams, SurveyParams
+from sarmesh.schemas.tasks import GotoParams, SurveyParams, TaskRequest
 
 if TYPE_CHECKING:
     from sarmesh.agents.segway.link import Odometry, SegwayLink
@@ -50,11 +61,10 @@ log = logging.getLogger(__name__)
 
 PosFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 
-# A latched link e-stop is released by a motion request only this long after it was engaged: longer
-# than the teleop deadman (0.5 s) and its 20 Hz loop, so a command fetched just before the e-stop
-# arrived can never undo it; anything later was admitted by the runtime after its release.
-_ESTOP_RELEASE_GUARD_S = 1.0
 _FEEDBACK_PERIOD_S = 0.5
+# A bus-off is over in ~0.2 s (reopen, resync); telemetry keeps reporting it this long so 10 Hz
+# observers and operators see that it happened.
+_BUS_OFF_HOLD_S = 2.0
 _TRACK_STEP_M = 0.05
 
 
@@ -70,6 +80,20 @@ class SegwayAgentConfig(Section):
     sweep_width_m: PosFloat = 1.0
     robot_radius_m: PosFloat = 0.40
     obstacle_margin_m: Annotated[float, Field(ge=0.0, allow_inf_nan=False)] = 0.15
+    # Planned clearance beyond radius + margin: absorbs map discretisation and tracking error, so the
+    # driven track (not just the plan) keeps the margin.
+    planning_clearance_m: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.1
+    obstacle_resolution_m: Annotated[float, Field(ge=0.02, le=1.0)] = 0.1
+    obstacle_check_ahead_m: PosFloat = 1.5
+    # Obstacle detections from this robot's own vision only, or from every robot (a shared map).
+    obstacle_sources: Literal["own", "all"] = "all"
+    obstacle_min_confidence: Annotated[float, Field(ge=0.0, le=1.0)] = 0.3
+    # The NCC's occupancy layer ("" = ignore it); cells at or above the threshold (0-100) are obstacles.
+    occupancy_layer: Annotated[str, Field(pattern=r"^([a-z][a-z0-9_]{0,31})?$")] = "occupancy"
+    occupied_threshold: Annotated[int, Field(ge=1, le=100)] = 50
+    start_x_m: Annotated[float, Field(allow_inf_nan=False)] = 0.0
+    start_y_m: Annotated[float, Field(allow_inf_nan=False)] = 0.0
+    start_yaw_rad: Annotated[float, Field(ge=-math.pi, le=math.pi)] = 0.0
     control_hz: Annotated[float, Field(ge=5.0, le=200.0)] = 50.0
     command_timeout_s: PosFloat = 0.5
     battery_full_v: PosFloat = 76.0
@@ -116,14 +140,14 @@ class _Controller:
         self._lock = threading.Lock()
         self._job: _Job | None = None
         self._stop = threading.Event()
+        # Lateness (s) of the last ticks that ran a job, for the jitter benchmark and diagnostics.
+        self.lateness_s: deque[float] = deque(maxlen=20_000)
         self._thread = threading.Thread(target=self._run, name=f"segway-control-{robot_id}", daemon=True)
         self._thread.start()
 
     def follow(self, ctx: TaskContext, nav: Navigator, on_tick: Callable[[_Job], None] | None = None) -> _Job:
         """Drive ``nav`` until it arrives; raise TaskCanceledError / TaskFailedError otherwise."""
-        job = _Job(nav, track=[self._pose().xy])
-        with self._lock:
-            self._job = job
+        job = self.start(nav)
         try:
             while not job.done.wait(_FEEDBACK_PERIOD_S if on_tick else 0.1):
                 if ctx.cancelled.is_set():
@@ -135,6 +159,13 @@ class _Controller:
         ctx.check()
         if job.failure:
             raise TaskFailedError(ctx.task_id, job.failure)
+        return job
+
+    def start(self, nav: Navigator) -> _Job:
+        """Make ``nav`` the active job (replacing any) and return it; ``job.done`` is set at the end."""
+        job = _Job(nav, track=[self._pose().xy])
+        with self._lock:
+            self._job = job
         return job
 
     def cancel(self, job: _Job | None = None) -> None:
@@ -175,6 +206,7 @@ class _Controller:
                 job = self._job
             now = time.monotonic()
             if job is not None:
+                self.lateness_s.append(now - next_t)
                 try:
                     self._tick(job, now - last)
                 except Exception as exc:  # a control bug must stop the robot, not kill the thread
@@ -204,7 +236,7 @@ class _SegwayGoto(Goto):
         a = self._agent
         # Aim inside the requested tolerance: the base still rolls a little after the last command.
         tol = max(self.spec.min_tolerance_m, 0.5 * params.tolerance_m)
-        nav = Navigator([(params.x_m, params.y_m)], a.limits(params.speed_mps, tol))
+        nav = a.navigator([(params.x_m, params.y_m)], a.limits(params.speed_mps, tol))
         a.controller_for(ctx).follow(ctx, nav)
         miss = a.pose().distance_to((params.x_m, params.y_m))
         if miss > params.tolerance_m:
@@ -226,6 +258,16 @@ class _SegwaySurvey(Survey):
         super().__init__(spec)
         self._agent = agent
 
+    def validate(self, req: TaskRequest) -> str | None:
+        """The base checks, then the survey speed against the advertised one (rejected, never clamped)."""
+        problem = super().validate(req)
+        if problem is None:
+            p = req.params
+            assert isinstance(p, SurveyParams)
+            if p.speed_mps is not None and p.speed_mps > self.spec.speed_mps:
+                problem = f"speed {p.speed_mps:g} m/s exceeds survey speed_mps {self.spec.speed_mps:g}"
+        return problem
+
     def _survey(self, ctx: TaskContext, params: SurveyParams) -> None:
         a = self._agent
         width = min(params.sweep_width_m, self.spec.sweep_width_m)
@@ -243,7 +285,8 @@ class _SegwaySurvey(Survey):
                 path = boustrophedon_polygon(list(params.polygon.vertices_m), width, start=start)
         except PlanningError as exc:
             raise TaskFailedError(ctx.task_id, f"no coverage path: {exc}") from exc
-        nav = Navigator(path, a.limits(params.speed_mps, a.cfg.goal_tolerance_m))
+        # Reach the first lane start exactly: cutting the approach corner shifts the whole first lane.
+        nav = a.navigator(path, a.limits(params.speed_mps, a.cfg.goal_tolerance_m), stops=(0,))
         reported: set[Cell] = set()
 
         def report(job: _Job, final: bool = False) -> None:
@@ -269,6 +312,9 @@ class _SegwayEStop(EStop):
     def _engage(self) -> None:
         self._agent.estop()
 
+    def _release(self) -> None:
+        self._agent.release_estop()
+
 
 class SegwayAgent(RobotAgent):
     """A Segway RMP 400 (or 200) with goto, velocity, survey, return-home and e-stop."""
@@ -281,14 +327,25 @@ class SegwayAgent(RobotAgent):
         self.url = backends.parse_url(url)
         self.model = "segway-rmp200" if (self.url.scheme == "sim" and self.url.host == "rmp200") else "segway-rmp400"
         self._lock = threading.Lock()
-        self.odometry = DifferentialOdometry(self.cfg.track_width_m)
         self._last_odo: Odometry | None = None
         self._link: SegwayLink | None = None
         self._controller: _Controller | None = None
-        self._estop_at: float | None = None
         self._closed = False
+        self._bus_offs_seen = 0
+        self._bus_off_at: float | None = None
         c = self.cfg
-        self.home = Pose(x_m=0.0, y_m=0.0, z_m=0.0, yaw_rad=0.0)
+        start = Pose2D(c.start_x_m, c.start_y_m, c.start_yaw_rad)
+        self.odometry = DifferentialOdometry(c.track_width_m, start)
+        self.home = Pose(x_m=start.x_m, y_m=start.y_m, z_m=0.0, yaw_rad=start.yaw_rad)
+        self.obstacles = ObstacleMap(
+            c.robot_radius_m + c.obstacle_margin_m, c.obstacle_resolution_m, c.planning_clearance_m
+        )
+        self.feed = ObstacleFeed(
+            self.obstacles,
+            FeedConfig(
+                robot_id, c.obstacle_sources, c.obstacle_min_confidence, c.occupancy_layer, c.occupied_threshold
+            ),
+        )
         goto = _SegwayGoto(
             GotoCapability(
                 max_speed_mps=c.max_linear_mps, min_tolerance_m=c.goal_tolerance_m, max_range_m=c.max_range_m
@@ -336,11 +393,16 @@ class SegwayAgent(RobotAgent):
         self._link = link
         self._controller = _Controller(link, self.pose, c.control_hz, self.robot_id)
 
+    def attach(self, session: Session) -> None:
+        """Feed the obstacle map from the mesh: obstacle detections and the NCC's occupancy layer."""
+        self.feed.attach(session)
+
     def close(self) -> None:
         with self._lock:
             if self._closed:
                 return
             self._closed = True
+        self.feed.close()
         if self._controller is not None:
             self._controller.close()
         if self._link is not None:
@@ -371,6 +433,10 @@ class SegwayAgent(RobotAgent):
             raise LinkError(f"segway agent {self.robot_id} is not started")
         return self._link
 
+    def navigator(self, path: Sequence[Point], limits: PursuitLimits, stops: Sequence[int] = ()) -> Navigator:
+        """A navigator on ``path`` that stops and re-plans around this agent's obstacle map."""
+        return Navigator(path, limits, self.obstacles, self.cfg.obstacle_check_ahead_m, stops)
+
     def limits(self, speed_mps: float | None, tolerance_m: float) -> PursuitLimits:
         c = self.cfg
         v = min(speed_mps or c.max_linear_mps, c.max_linear_mps)
@@ -381,34 +447,23 @@ class SegwayAgent(RobotAgent):
             min_angular_radps=min(0.25, c.max_angular_radps),
             max_accel_mps2=c.max_accel_mps2,
             goal_tolerance_m=tolerance_m,
+            # Finish turns on lane ends tightly: a residual heading error becomes cross-track error
+            # along the whole next lane, and adjacent swaths only just touch.
+            aligned_rad=0.04,
         )
 
-    def controller_for(self, ctx: TaskContext) -> _Controller:
-        """The control thread, once a latched link e-stop has gone stale and been released.
+    @property
+    def control_loop(self) -> _Controller:
+        """The ``segway-control`` thread's driver (``start(nav)`` / ``cancel()`` / ``lateness_s``)."""
+        if self._controller is None:
+            raise LinkError(f"segway agent {self.robot_id} is not started")
+        return self._controller
 
-        The runtime admits a task only after its own e-stop is released, but a repeating broadcaster
-        re-engages the link up to then, so wait out the guard here (cancelable) instead of failing.
-        """
-        while True:
-            try:
-                self._release_stale_estop(ctx.task_id)
-                break
-            except TaskFailedError:
-                if not ctx.sleep(0.1):
-                    ctx.check()
+    def controller_for(self, ctx: TaskContext) -> _Controller:
+        """The control thread (tasks are admitted by the runtime only while no e-stop is latched)."""
         if self._controller is None:
             raise TaskFailedError(ctx.task_id, "segway agent is not started")
         return self._controller
-
-    def _release_stale_estop(self, what: str) -> None:
-        link = self.link()
-        with self._lock:
-            at = self._estop_at
-            if at is not None and time.monotonic() - at < _ESTOP_RELEASE_GUARD_S:
-                raise TaskFailedError(what, "e-stop engaged moments ago")
-            self._estop_at = None
-        if at is not None:
-            link.release_estop()
 
     def drive(self, linear_mps: float, angular_radps: float) -> None:
         """Direct velocity (m/s, rad/s CCW); the link zeroes it if not renewed within command_timeout_s."""
@@ -417,20 +472,22 @@ class SegwayAgent(RobotAgent):
             link.stop()
             return
         try:
-            self._release_stale_estop("teleop")
-        except TaskFailedError:
-            log.warning("segway: velocity command dropped, e-stop engaged moments ago")
-            return
-        link.command(linear_mps, angular_radps)
+            link.command(linear_mps, angular_radps)
+        except CommandRejectedError as exc:
+            # Only possible in the instant between an e-stop's delivery and the runtime's latch.
+            log.warning("segway: velocity command dropped: %s", exc)
 
     def estop(self) -> None:
         """Latch the link's e-stop (zero now, motion refused); non-blocking."""
-        with self._lock:
-            self._estop_at = time.monotonic()
         if self._controller is not None:
             self._controller.cancel()
         if self._link is not None:
             self._link.estop()
+
+    def release_estop(self) -> None:
+        """The runtime released its e-stop: let the link accept motion again (the robot stays still)."""
+        if self._link is not None:
+            self._link.release_estop()
 
     # --- RobotAgent ---------------------------------------------------------------------------------
     def capabilities(self) -> Sequence[CapabilityImpl]:
@@ -456,6 +513,11 @@ class SegwayAgent(RobotAgent):
         c = self.cfg
         battery = 0.0 if volts is None else (volts - c.battery_empty_v) / (c.battery_full_v - c.battery_empty_v)
         faults = ls.faults
+        now = time.monotonic()
+        if ls.stats.bus_offs > self._bus_offs_seen:
+            self._bus_offs_seen, self._bus_off_at = ls.stats.bus_offs, now
+        if self._bus_off_at is not None and now - self._bus_off_at < _BUS_OFF_HOLD_S:
+            faults = (*faults, "link.bus_off")
         health = Health.OK if ls.link_ok and not faults else (Health.DEGRADED if ls.link_ok else Health.FAULT)
         return RobotState(
             pose=Pose(x_m=p.x_m, y_m=p.y_m, z_m=0.0, yaw_rad=p.yaw_rad),

@@ -12,7 +12,7 @@ from sarmesh.agents.segway import codec
 from sarmesh.agents.segway.link import LinkConfig, LinkState, SegwayLink
 from sarmesh.errors import CommandRejectedError, ConfigError, LinkError, LinkTimeoutError
 from sarmesh.middleware import backends
-from tests.agents.segway.conftest import SimProcess
+from tests.agents.segway.simproc import SimProcess
 
 pytestmark = pytest.mark.integration
 

@@ -1,7 +1,7 @@
 """Boustrophedon (lawnmower) coverage paths inside a polygon or a set of grid cells.
 
 Lanes run along the sweep direction, ``sweep_width_m`` apart at most, the outer ones ``sweep_width_m/2``
-inside the area so the swath reaches the boundary; lane ends are inset by ``inset_m`` (default 0.4 of a
+inside the area so the swath reaches the boundary; lane ends are inset by ``inset_m`` (default 0.25 of a
 swath: a round swath at a lane end misses the corners, and the real track rounds them further).
 For a polygon the default direction is parallel to the convex-hull edge that minimises the
 polygon's width across it, which minimises the number of lanes (and turns). Lanes broken by a
@@ -35,7 +35,7 @@ class Grid:
 
 
 Segment = tuple[Point, Point]
-DEFAULT_INSET_FRAC = 0.4
+DEFAULT_INSET_FRAC = 0.25
 
 
 def _rotate(p: Point, c: float, s: float) -> Point:

@@ -4,15 +4,16 @@ Steers toward the point one look-ahead distance along the path (curvature ``2·y
 frame). Speed is regulated: capped by the limits, slowed for curvature so the turn-rate limit holds,
 slowed near the goal so the base can stop within its deceleration, and rate-limited by the
 acceleration limit. A heading error beyond ``rotate_in_place_rad`` turns in place first, which a
-skid-steer base can do; waypoints where the path turns sharper than ``corner_angle_rad`` are reached
-and turned on rather than cut. Done when within ``goal_tolerance_m`` of the last waypoint.
+skid-steer base can do; waypoints where the path turns sharper than ``corner_angle_rad`` (and any the
+caller lists in ``stops``) are reached and turned on rather than cut. Done when within
+``goal_tolerance_m`` of the last waypoint.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 from sarmesh.agents.common.control.pose import Point, Pose2D
@@ -62,7 +63,7 @@ class PursuitCommand:
 class PurePursuit:
     """Tracks ``path`` (waypoints in m); call :meth:`step` at the control rate."""
 
-    def __init__(self, path: Sequence[Point], limits: PursuitLimits | None = None) -> None:
+    def __init__(self, path: Sequence[Point], limits: PursuitLimits | None = None, stops: Iterable[int] = ()) -> None:
         if not path:
             raise PlanningError("cannot follow an empty path")
         for p in path:
@@ -74,15 +75,22 @@ class PurePursuit:
         self._origin: Point | None = None
         self._v = 0.0
         self._rotating = False
+        self._turn_on_corner = False
         self._cum = [0.0]
         for a, b in itertools.pairwise(self.path):
             self._cum.append(self._cum[-1] + math.dist(a, b))
         self._sharp = [False] * len(self.path)
         for i in range(1, len(self.path) - 1):
-            a, b, c = self.path[i - 1], self.path[i], self.path[i + 1]
-            turn = math.atan2(c[1] - b[1], c[0] - b[0]) - math.atan2(b[1] - a[1], b[0] - a[0])
-            self._sharp[i] = abs(math.remainder(turn, 2.0 * math.pi)) > self.limits.corner_angle_rad
+            self._sharp[i] = self._turn_is_sharp(self.path[i - 1], self.path[i], self.path[i + 1])
+        # Waypoints the caller needs reached, not cut (a detour's vertices hug an obstacle's margin).
+        self.stops = frozenset(i for i in stops if 0 <= i < len(self.path) - 1)
+        for i in self.stops:
+            self._sharp[i] = True
         self.done = False
+
+    def _turn_is_sharp(self, a: Point, b: Point, c: Point) -> bool:
+        turn = math.atan2(c[1] - b[1], c[0] - b[0]) - math.atan2(b[1] - a[1], b[0] - a[0])
+        return abs(math.remainder(turn, 2.0 * math.pi)) > self.limits.corner_angle_rad
 
     @property
     def segment_index(self) -> int:
@@ -107,6 +115,8 @@ class PurePursuit:
             reach = self.limits.corner_tolerance_m if self._sharp[self._seg] else self.limits.min_lookahead_m
             if t < 1.0 and math.dist(p, b) > reach:
                 return
+            # Turn on a corner until aligned with the next leg, or the leg starts off-line.
+            self._turn_on_corner = self._sharp[self._seg]
             self._seg += 1
 
     def _lookahead_point(self, p: Point, lookahead: float) -> Point:
@@ -139,6 +149,9 @@ class PurePursuit:
         lim = self.limits
         if self._origin is None:
             self._origin = pose.xy
+            # The approach to the first waypoint is a corner too (a coverage path's first lane start).
+            far = len(self.path) > 1 and math.dist(self._origin, self.path[0]) > self.limits.corner_tolerance_m
+            self._sharp[0] = 0 in self.stops or (far and self._turn_is_sharp(self._origin, self.path[0], self.path[1]))
         p = pose.xy
         goal = self.path[-1]
         self._advance(p)
@@ -155,7 +168,11 @@ class PurePursuit:
         lx, ly = pose.to_local(target)
         heading_err = math.atan2(ly, lx)
         # Hysteresis: once turning in place, finish the turn, or the lane starts off-line.
-        self._rotating = abs(heading_err) > (lim.aligned_rad if self._rotating else lim.rotate_in_place_rad)
+        if self._turn_on_corner:
+            self._turn_on_corner = False
+            self._rotating = abs(heading_err) > lim.aligned_rad
+        else:
+            self._rotating = abs(heading_err) > (lim.aligned_rad if self._rotating else lim.rotate_in_place_rad)
         if self._rotating:
             self._v = 0.0
             rate = max(lim.min_angular_radps, min(lim.max_angular_radps, lim.heading_gain * abs(heading_err)))

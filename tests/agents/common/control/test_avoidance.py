@@ -97,3 +97,18 @@ def test_navigator_fails_with_a_reason_when_boxed_in() -> None:
     assert cmd.state is NavState.FAILED and "no way around" in cmd.message
     assert (cmd.linear_mps, cmd.angular_radps) == (0.0, 0.0)
     assert boxed.step(Pose2D(), 0.02).state is NavState.FAILED  # stays failed, never moves
+
+
+def test_a_layer_is_replaced_whole_and_points_stay() -> None:
+    obstacles = ObstacleMap(inflation_m=0.3, clearance_m=0.1)
+    grid = Grid(0.0, 0.0, 1.0, 5, 5)
+    obstacles.add_point(0.5, 4.5)
+    obstacles.set_layer("occupancy", grid, [(2, 2)])
+    assert obstacles.is_blocked((2.5, 2.5)) and obstacles.is_blocked((1.75, 2.5))
+    assert not obstacles.is_blocked((1.65, 2.5)) and obstacles.plan_blocked((1.65, 2.5))
+    v = obstacles.version
+    obstacles.set_layer("occupancy", grid, [(2, 2)])
+    assert obstacles.version == v  # unchanged layer: no new version, no re-check
+    obstacles.set_layer("occupancy", grid, [(0, 4)])
+    assert not obstacles.is_blocked((2.5, 2.5)) and obstacles.is_blocked((4.5, 0.5))
+    assert obstacles.is_blocked((0.5, 4.5))  # detections are not part of the layer
