@@ -104,6 +104,13 @@ def detections_all(mission: str) -> str:
     return f"{_root(mission)}/detections/*/*"
 
 
+def detections_of_kind(mission: str, kind: str) -> str:
+    """Detections of one kind (``victim`` or ``obstacle``) from every robot."""
+    if kind not in DETECTION_KINDS:
+        raise KeyGrammarError(f"detection kind {kind!r} is not one of {DETECTION_KINDS}")
+    return f"{_root(mission)}/detections/*/{kind}"
+
+
 def detection_acks(mission: str, robot_id: str) -> str:
     """NCC → robot: which detections are stored."""
     return f"{_root(mission)}/ncc/acks/{validate_id(robot_id, 'robot id')}"

@@ -26,6 +26,7 @@ M = "quake-01"
         (keys.teleop(M, "d1"), "sarmesh/quake-01/robots/d1/teleop"),
         (keys.detections(M, "d1", "victim"), "sarmesh/quake-01/detections/d1/victim"),
         (keys.detections_all(M), "sarmesh/quake-01/detections/*/*"),
+        (keys.detections_of_kind(M, "obstacle"), "sarmesh/quake-01/detections/*/obstacle"),
         (keys.detection_acks(M, "d1"), "sarmesh/quake-01/ncc/acks/d1"),
         (keys.assignment(M, "d1"), "sarmesh/quake-01/ncc/assignments/d1"),
         (keys.map_layer(M, "occupancy"), "sarmesh/quake-01/ncc/map/occupancy"),

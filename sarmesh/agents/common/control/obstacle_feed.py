@@ -74,7 +74,7 @@ class ObstacleFeed:
         if self._thread is not None:
             return
         self._session = session
-        self._where = keys.detections_all(session.mission)
+        self._where = keys.detections_of_kind(session.mission, "obstacle")
         self._subs.append(session.subscribe(self._where, Detection3D, self._enqueue))
         if self.cfg.layer:
             key = keys.map_layer(session.mission, self.cfg.layer)
