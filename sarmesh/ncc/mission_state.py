@@ -75,6 +75,10 @@ class MissionState:
         return self._robot_index.setdefault(robot_id, len(self._robot_index))
 
     # -- progress ------------------------------------------------------------------------------------
+    def remaining(self) -> int:
+        """Searchable cells not covered yet."""
+        return int((self.mission.coverable() & ~self.covered).sum())
+
     def covered_fraction(self) -> float:
         """Share of the searchable cells covered so far."""
         cov = self.mission.coverable()
@@ -105,11 +109,23 @@ class MissionState:
         sensor: str = "track",
     ) -> int:
         """Record a telemetry pose in the track; with ``footprint_m`` also mark the cells it sweeps as covered."""
+        self.record_track(robot_id, stamp_ms, x_m, y_m, z_m, yaw_rad)
+        if footprint_m is None or footprint_m <= 0:
+            return 0
+        return self.mark_footprint(robot_id, x_m, y_m, footprint_m, sensor, stamp_ms)
+
+    def record_track(
+        self, robot_id: str, stamp_ms: int, x_m: float, y_m: float, z_m: float = 0.0, yaw_rad: float = 0.0
+    ) -> None:
+        """Append one pose (m, rad) to the robot's stored track."""
         if not all(math.isfinite(v) for v in (x_m, y_m, z_m, yaw_rad)):
             raise CommandRejectedError(f"pose from {robot_id} is not finite: {(x_m, y_m, z_m, yaw_rad)}")
         self.store.add_track_points(robot_id, [(stamp_ms, x_m, y_m, z_m, yaw_rad)])
-        if footprint_m is None or footprint_m <= 0:
-            return 0
+
+    def footprint_cells(self, x_m: float, y_m: float, footprint_m: float) -> list[Cell]:
+        """Grid cells whose centre lies inside the square ``footprint_m`` wide centred on ``(x_m, y_m)``."""
+        if not (math.isfinite(x_m) and math.isfinite(y_m)) or footprint_m <= 0:
+            return []
         grid = self.mission.grid
         rad = footprint_m / 2.0
         r0, c0 = grid.cell_of(x_m - rad, y_m - rad)
@@ -120,7 +136,13 @@ class MissionState:
                 cx, cy = grid.centre_of((r, c))
                 if abs(cx - x_m) <= rad and abs(cy - y_m) <= rad:
                     cells.append((r, c))
-        return self.mark_covered(robot_id, cells, sensor, stamp_ms)
+        return cells
+
+    def mark_footprint(
+        self, robot_id: str, x_m: float, y_m: float, footprint_m: float, sensor: str, stamp_ms: int | None = None
+    ) -> int:
+        """Mark the cells a square sensor footprint ``footprint_m`` wide sweeps at a pose; returns how many are new."""
+        return self.mark_covered(robot_id, self.footprint_cells(x_m, y_m, footprint_m), sensor, stamp_ms)
 
     # -- detections ----------------------------------------------------------------------------------
     def ingest_detections(self, dets: Sequence[DetectionRecord]) -> list[str]:
@@ -164,6 +186,10 @@ class MissionState:
         """A robot able to survey joined (or came back): re-split the uncovered area including it."""
         previous = self.fleet.get(robot.robot_id)
         self.fleet[robot.robot_id] = robot
+        if self.remaining() == 0:
+            # Nothing left to search: the robot is in the fleet, with nothing to do.
+            self.store.add_event("info", "fleet", f"{robot.robot_id} joined ({robot.platform}); area already covered")
+            return []
         try:
             out = self.replan(f"{robot.robot_id} joined")
         except PlanningError:
@@ -184,6 +210,8 @@ class MissionState:
         self.store.add_event("warning", "fleet", f"{robot_id} lost")
         if not self.fleet:
             self.plan = None
+            return []
+        if self.remaining() == 0:
             return []
         return self.replan(f"{robot_id} lost")
 
