@@ -14,6 +14,7 @@ Dispatch is by capability: only robots that advertise ``survey.area`` are planne
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -731,7 +732,9 @@ class NccService:
         records: list[DetectionRecord] = []
         for m in msgs:
             try:
-                rec = from_message(m)
+                # Robots number their detections themselves, so only (robot, id) is unique in a mission;
+                # "/" cannot occur in an id, so the mission-wide key is unambiguous.
+                rec = dataclasses.replace(from_message(m), detection_id=f"{m.robot_id}/{m.detection_id}")
                 rec.validate()
             except MalformedDetectionError as exc:
                 self._count("detections_malformed")
@@ -745,8 +748,9 @@ class NccService:
         for rec in records:
             if rec.detection_id in stored:
                 ids = by_robot.setdefault(rec.robot_id, [])
-                if rec.detection_id not in ids:
-                    ids.append(rec.detection_id)
+                robot_side_id = rec.detection_id.split("/", 1)[1]
+                if robot_side_id not in ids:
+                    ids.append(robot_side_id)
         for rid, ids in by_robot.items():
             ack(self.session, rid, ids)
             self._count("detections_acked", len(ids))

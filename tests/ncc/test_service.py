@@ -379,24 +379,27 @@ def test_detections_are_stored_deduplicated_and_acked_after_commit(rig: Rig) -> 
     put(keys.detections(rig.mission_id, "r1", "victim"), _det("r1", "r1-cam", 1.0, 1.0, "camera"))  # malformed
     put(keys.detections(rig.mission_id, "r1", "victim"), _det("r2", "r2-forged", 9.0, 9.0))  # foreign key
     s1.zenoh.put(keys.detections(rig.mission_id, "r1", "victim"), b"\xc1garbage")
+    # Robots number detections themselves: r2 reusing r1's id is a different detection, stored and acked.
+    put(keys.detections(rig.mission_id, "r2", "victim"), _det("r2", "r1-a", 20.0, 20.0))
     put(keys.detections(rig.mission_id, "r1", "victim"), _det("r1", "r1-last", 30.0, 30.0))
     with cond:
-        assert cond.wait_for(lambda: "r1-last" in acks["r1"] and "r2-a" in acks["r2"], 10.0), acks
+        assert cond.wait_for(lambda: "r1-last" in acks["r1"] and {"r2-a", "r1-a"} <= set(acks["r2"]), 10.0), acks
     assert "r1-a" in acks["r1"] and "r1-cam" not in acks["r1"]
     n = acks["r1"].count("r1-a")
     put(keys.detections(rig.mission_id, "r1", "victim"), _det("r1", "r1-a", 2.0, 2.0))  # a later resend
     with cond:
         assert cond.wait_for(lambda: acks["r1"].count("r1-a") > n, 10.0), acks
     assert "r2-forged" not in acks["r2"] and "r2-forged" not in acks["r1"]
-    assert rig.store.detection_count() == 3
-    assert rig.service.call(lambda s: len(s.registry.entities("victim"))) == 2
+    assert rig.store.detection_count() == 4
+    assert rig.service.call(lambda s: len(s.registry.entities("victim"))) == 3
     assert rig.service.stats()["detections_malformed"] == 1
     # What was acknowledged survives a restart.
     rig.restart()
     assert rig.service.call(lambda s: sorted(d for e in s.registry.entities() for d in e.members)) == [
-        "r1-a",
-        "r1-last",
-        "r2-a",
+        "r1/r1-a",
+        "r1/r1-last",
+        "r2/r1-a",
+        "r2/r2-a",
     ]
 
 
