@@ -190,7 +190,7 @@ def cmd_keys(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from sarmesh.demo import run_demo
 
-    return run_demo(duration_s=args.duration, quiet=args.quiet)
+    return run_demo(duration_s=args.duration, quiet=args.quiet, drone=args.drone)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -237,6 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="the whole mission on localhost with simulated robots")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--no-drone", dest="drone", action="store_false", help="ground robots only")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("sim", help="hardware simulators that speak the real protocols")

@@ -1,106 +1,226 @@
-"""``sarmesh demo``: a mission on localhost with simulated robots in separate processes.
+"""``sarmesh demo``: the whole mission on localhost, every part in its own process.
+
+An NCC, two simulated Segway RMPs (the agent drives the real RMP CAN protocol into the simulator through
+python-can's socketcand client), a simulated ArduCopter drone (real MAVLink), and a vision worker riding on
+segway-1 that turns a synthetic stereo/thermal scene into victim and obstacle points. The NCC splits the
+search area by capability, the robots cover it, one Segway is killed half way and the NCC re-plans its
+uncovered cells among the survivors, detections flow through the robots' durable outboxes, and at the end
+the operator's e-stop halts everyone and the mission report is printed from the NCC's database.
 
 Everything runs on explicit loopback endpoints with multicast off, so nothing leaves this machine.
 """
 
 from __future__ import annotations
 
+import subprocess
+import sys
+import threading
 import time
+from dataclasses import dataclass, field
 
 from sarmesh.cli import fleet_table
 from sarmesh.errors import SarmeshError
+from sarmesh.middleware import keys
 from sarmesh.middleware.config import ZenohConfig
-from sarmesh.middleware.registry import Registry
+from sarmesh.middleware.registry import FleetEvent, Registry, RobotEntry
 from sarmesh.middleware.safety import EStopBroadcaster
 from sarmesh.middleware.session import open_session
-from sarmesh.middleware.tasks import TaskClient
-from sarmesh.procs import ProcessGroup, agent_toml, endpoint, free_port
-from sarmesh.schemas.geometry import GridSpec
-from sarmesh.schemas.tasks import GotoParams, SurveyParams
+from sarmesh.procs import ProcessGroup, endpoint, free_port
+from sarmesh.schemas.detections import DetectionAck
+from sarmesh.schemas.ncc import CoverageAssignment, MapLayerDelta
 
 MISSION = "demo"
 
+# A 12 x 8 m rubble field, 1 m cells: '@' rubble (blocks ground robots; the drone flies over it).
+AREA = [
+    "............",
+    "..@@........",
+    "..@@....@...",
+    "........@...",
+    "...@........",
+    "......@@....",
+    "......@@....",
+    "............",
+]
 
-def run_demo(duration_s: float | None = None, quiet: bool = False) -> int:
-    """Run the demo mission; return 0 when every step succeeded."""
+
+@dataclass
+class Board:
+    """What the operator console has seen, guarded by one condition."""
+
+    cond: threading.Condition = field(default_factory=threading.Condition)
+    covered: set[tuple[int, int]] = field(default_factory=set)
+    assignments: dict[str, CoverageAssignment] = field(default_factory=dict)
+    acked: int = 0
+    events: list[str] = field(default_factory=list)
+
+    def on_delta(self, msg: MapLayerDelta, key: str) -> None:
+        with self.cond:
+            self.covered.update((int(r), int(c)) for r, c, v in msg.cells if v > 0)
+            self.cond.notify_all()
+
+    def on_assignment(self, msg: CoverageAssignment, key: str) -> None:
+        with self.cond:
+            old = self.assignments.get(msg.robot_id)
+            if old is None or msg.version > old.version:
+                self.assignments[msg.robot_id] = msg
+                self.events.append(f"assignment v{msg.version} for {msg.robot_id}: {len(msg.cells)} cells")
+            self.cond.notify_all()
+
+    def on_ack(self, msg: DetectionAck, key: str) -> None:
+        with self.cond:
+            self.acked += len(msg.detection_ids)
+            self.cond.notify_all()
+
+    def on_fleet(self, event: FleetEvent) -> None:
+        with self.cond:
+            self.events.append(f"{event.robot_id} {event.kind.value}")
+            self.cond.notify_all()
+
+
+def _ncc_toml(port: int, db: str) -> str:
+    return (
+        f'[mission]\nid = "{MISSION}"\narea = "area.map"\ncell_size_m = 1.0\n'
+        "origin_lat_deg = -34.6037\norigin_lon_deg = -58.3816\norigin_alt_m = 25.0\n"
+        "air_over_obstacles = true\n\n"
+        f'[zenoh]\nmode = "router"\nlisten = ["{endpoint(port)}"]\nmulticast = false\nlease_ms = 2000\n'
+        "retry_max_ms = 300\n\n"
+        f'[store]\npath = "{db}"\nsynchronous = "NORMAL"\n\n'
+        "[ncc]\njoin_wait_s = 3.0\nmap_flush_s = 0.2\n"
+    )
+
+
+def _robot_toml(robot_id: str, kind: str, port: int, ncc_port: int, backend: str, agent: str) -> str:
+    return (
+        f'[mission]\nid = "{MISSION}"\norigin_lat_deg = -34.6037\norigin_lon_deg = -58.3816\norigin_alt_m = 25.0\n\n'
+        f'[zenoh]\nmode = "router"\nlisten = ["{endpoint(port)}"]\nconnect = ["{endpoint(ncc_port)}"]\n'
+        "multicast = false\nlease_ms = 2000\nretry_max_ms = 300\n\n"
+        f'[robot]\nid = "{robot_id}"\ntype = "{kind}"\nbackend = "{backend}"\n\n[agent]\n{agent}'
+    )
+
+
+def _vision_toml(robot_port: int, outbox: str) -> str:
+    return (
+        f'[mission]\nid = "{MISSION}"\n\n'
+        f'[zenoh]\nmode = "client"\nconnect = ["{endpoint(robot_port)}"]\nmulticast = false\n\n'
+        '[vision]\nrobot_id = "segway-1"\nsource = "synthetic://scene?objects=5&seed=3&victims=2"\n'
+        f'detectors = ["shape", "thermal"]\nframe = "mission"\noutbox_db = "{outbox}"\n'
+        "pose_wait_s = 20\npose_max_age_s = 2\ndrain_timeout_s = 60\n\n"
+        "[vision.mount]\nx_m = 0.30\nz_m = 0.60\n"
+    )
+
+
+def _estopped(entry: RobotEntry | None) -> bool:
+    return entry is not None and entry.telemetry is not None and entry.telemetry.mode.value == "estopped"
+
+
+def run_demo(duration_s: float | None = None, quiet: bool = False, drone: bool = True) -> int:
+    """Run the mission; return 0 when every step succeeded. ``duration_s`` caps the coverage phase."""
 
     def say(text: str) -> None:
         if not quiet:
             print(text, flush=True)
 
-    robots = {"rover-1": (0.0, 0.0), "rover-2": (4.0, 0.0)}
-    ports = {rid: free_port() for rid in robots}
+    limit_s = duration_s or 240.0
     ncc_port = free_port()
+    ports = {"segway-1": free_port(), "segway-2": free_port(), "drone-1": free_port()}
     with ProcessGroup() as group:
-        say(f"starting {len(robots)} simulated robots (separate processes, loopback only)")
-        children = []
-        for rid, (x, y) in robots.items():
-            cfg = group.write(
-                f"{rid}.toml",
-                agent_toml(MISSION, rid, endpoint(ports[rid]), [], backend=f"kinematic://?x={x}&y={y}&speed=2.0"),
-            )
-            children.append(group.start(rid, ["agent", "--config", str(cfg)]))
-        for child in children:
-            child.wait_for("up on")
-        zcfg = ZenohConfig(
-            mode="router",
-            listen=(endpoint(ncc_port),),
-            connect=tuple(endpoint(p) for p in ports.values()),
-            multicast=False,
+        group.write(
+            "area.map", f"type octile\nheight {len(AREA)}\nwidth {len(AREA[0])}\nmap\n" + "\n".join(AREA[::-1]) + "\n"
         )
-        with open_session(zcfg, MISSION) as session, Registry(session) as registry:
-            if not registry.wait_for(lambda r: set(robots) <= set(r), 10.0):
-                raise SarmeshError(f"robots did not register: saw {sorted(registry.robots())}")
-            say(
-                f"registry: {len(registry.robots())} robots; goto providers: "
-                f"{[d.robot_id for d in registry.providers('locomotion.goto')]}"
+        db = str(group.dir / "mission.sqlite")
+        ncc_cfg = group.write("ncc.toml", _ncc_toml(ncc_port, db))
+        say("starting the NCC and the robots (separate processes, loopback only)")
+        ncc = group.start("ncc", ["ncc", "--config", str(ncc_cfg)])
+        ncc.wait_for("ncc up", 30)
+        robots = {
+            "segway-1": ("segway", "sim://", "start_x_m = 0.5\nstart_y_m = 0.5\n"),
+            "segway-2": ("segway", "sim://", "start_x_m = 11.5\nstart_y_m = 0.5\nstart_yaw_rad = 3.14159\n"),
+        }
+        if drone:
+            robots["drone-1"] = (
+                "drone",
+                "sim://?gps_lock_s=1",
+                "survey_altitude_m = 3.0\ntakeoff_altitude_m = 3.0\nmax_speed_mps = 3.0\n",
             )
-            time.sleep(0.3)
-            say(fleet_table(registry.robots()))
+        children = {}
+        for rid, (kind, backend, agent) in robots.items():
+            cfg = group.write(f"{rid}.toml", _robot_toml(rid, kind, ports[rid], ncc_port, backend, agent))
+            children[rid] = group.start(rid, ["agent", "--config", str(cfg)])
+        for child in children.values():
+            child.wait_for("up on", 60)
 
-            client = TaskClient(session, issuer="ncc")
-            goals = {"rover-1": (3.0, 4.0), "rover-2": (6.0, 3.0)}
-            handles = [
-                client.submit(rid, GotoParams(x_m=gx, y_m=gy, tolerance_m=0.1), timeout_s=30.0)
-                for rid, (gx, gy) in goals.items()
-            ]
-            for h in handles:
-                final = h.wait(35.0)
-                pose = registry.get(h.robot_id)
-                say(
-                    f"{h.robot_id}: {h.request.params.kind} -> {final.state.value}"
-                    + (
-                        f" at ({pose.telemetry.pose.x_m:.2f}, {pose.telemetry.pose.y_m:.2f})"
-                        if pose and pose.telemetry
-                        else ""
-                    )
-                )
-                h.close()
+        zcfg = ZenohConfig(listen=(endpoint(free_port()),), connect=(endpoint(ncc_port),), multicast=False)
+        board = Board()
+        with open_session(zcfg, MISSION) as session, Registry(session) as registry:
+            registry.on_event(board.on_fleet)
+            session.subscribe(keys.map_layer(MISSION, "coverage"), MapLayerDelta, board.on_delta, check=None)
+            session.subscribe(keys.assignments_all(MISSION), CoverageAssignment, board.on_assignment)
+            for rid in robots:
+                session.subscribe(keys.detection_acks(MISSION, rid), DetectionAck, board.on_ack)
+            if not registry.wait_for(lambda r: set(robots) <= set(r), 30.0):
+                raise SarmeshError(f"robots did not register: saw {sorted(registry.robots())}")
+            say(f"fleet registered; survey.area providers: {[d.robot_id for d in registry.providers('survey.area')]}")
+            vision_cfg = group.write("vision.toml", _vision_toml(ports["segway-1"], str(group.dir / "outbox.db")))
+            vision = group.start("vision", ["vision", "run", "--config", str(vision_cfg), "--frames", "3"])
 
-            grid = GridSpec(origin_x_m=0.0, origin_y_m=0.0, cell_size_m=1.0, width=4, height=3)
-            cells = tuple((r, c) for r in range(3) for c in range(4))
-            with client.submit(
-                "rover-1", SurveyParams(grid=grid, cells=cells, sweep_width_m=1.0), timeout_s=60.0
-            ) as survey:
-                covered = 0
-                for status in survey.statuses(timeout_s=60.0):
-                    covered += len(status.covered_cells)
-                    if status.covered_cells:
-                        say(f"rover-1 survey: {status.progress_frac:4.0%} ({covered}/{len(cells)} cells)")
-                say(f"rover-1 survey -> {survey.wait(1.0).state.value}")
+            free = sum(row.count(".") for row in AREA) + (sum(row.count("@") for row in AREA) if drone else 0)
+            start = time.monotonic()
+            killed = False
+            shown = 0
+            last_print = 0.0
+            while time.monotonic() - start < limit_s:
+                with board.cond:
+                    board.cond.wait(1.0)
+                    covered = len(board.covered)
+                    new_events, shown = board.events[shown:], len(board.events)
+                for e in new_events:
+                    say(f"  [{time.monotonic() - start:5.1f} s] {e}")
+                if time.monotonic() - last_print > 10:
+                    last_print = time.monotonic()
+                    say(f"coverage {covered}/{free} cells, detections acknowledged: {board.acked}")
+                if not killed and covered >= free * 0.35:
+                    killed = True
+                    say("segway-2 fails (process killed): the NCC re-splits its uncovered cells")
+                    children["segway-2"].kill()
+                if covered >= free:
+                    break
+            with board.cond:
+                covered = len(board.covered)
+            say(f"coverage {covered}/{free} cells after {time.monotonic() - start:.0f} s")
+            say(vision.wait_for("(acked", 90))
 
             estop = EStopBroadcaster(session, "operator")
             try:
-                estop.engage(reason="demo")
-                registry.wait_for(
-                    lambda r: all(e.telemetry is not None and e.telemetry.mode.value == "estopped" for e in r.values()),
-                    3.0,
-                )
-                say("after e-stop:\n" + fleet_table(registry.robots()))
-                estop.release(reason="demo over")
+                estop.engage(reason="demo over")
+                live = set(robots) - {"segway-2"}
+                registry.wait_for(lambda r: all(_estopped(r.get(rid)) for rid in live), 5.0)
+                say("after the operator's e-stop:\n" + fleet_table(registry.robots()))
             finally:
                 estop.close()
-            if duration_s:
-                time.sleep(max(0.0, duration_s))
-        say("demo finished: every robot registered, executed its task, and stopped on e-stop")
+        ncc.stop()
+        report = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "sarmesh",
+                "mission",
+                "report",
+                "--db",
+                db,
+                "--config",
+                str(ncc_cfg),
+                "--format",
+                "markdown",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            check=False,
+        )
+        say(report.stdout.strip() or report.stderr.strip())
+        if covered < free:
+            say(f"demo ended with {free - covered} cells uncovered")
+            return 1
+    say("demo finished: the area is covered, detections are stored, every robot stopped on e-stop")
     return 0

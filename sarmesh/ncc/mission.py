@@ -196,6 +196,10 @@ def load_area(
 _MISSION_KEYS = frozenset(
     {
         "name",
+        "id",
+        "origin_lat_deg",
+        "origin_lon_deg",
+        "origin_alt_m",
         "area",
         "cell_size_m",
         "origin",
@@ -212,7 +216,9 @@ def mission_from_config(section: Mapping[str, Any], base_dir: str | Path = ".") 
 
     Keys: ``area`` (file), ``cell_size_m``, ``name``, ``origin = {lat_deg, lon_deg, alt_m}``, ``keep_out``
     (list of GeoJSON files whose polygons are all keep-out), ``occupied_threshold``, ``transit_outside_area``,
-    ``air_over_obstacles``.
+    ``air_over_obstacles``. The agents' spelling is accepted too, so one ``[mission]`` table serves every
+    process: ``id`` (the mission id, used as the name when ``name`` is absent) and flat ``origin_lat_deg``,
+    ``origin_lon_deg``, ``origin_alt_m``.
     """
     unknown = set(section) - _MISSION_KEYS
     if unknown:
@@ -221,6 +227,18 @@ def mission_from_config(section: Mapping[str, Any], base_dir: str | Path = ".") 
         raise ConfigError("[mission]: 'area' (a .geojson, .map or .png file) is required")
     base = Path(base_dir)
     origin = None
+    flat = [k for k in ("origin_lat_deg", "origin_lon_deg", "origin_alt_m") if k in section]
+    if flat and "origin" in section:
+        raise ConfigError("[mission]: give the origin once, as origin = {...} or as origin_lat_deg/origin_lon_deg")
+    if flat:
+        try:
+            origin = GeoOrigin(
+                float(section["origin_lat_deg"]),
+                float(section["origin_lon_deg"]),
+                float(section.get("origin_alt_m", 0)),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ConfigError(f"[mission] origin_lat_deg/origin_lon_deg invalid: {exc}") from exc
     if "origin" in section:
         o = section["origin"]
         if not isinstance(o, Mapping):
@@ -235,8 +253,8 @@ def mission_from_config(section: Mapping[str, Any], base_dir: str | Path = ".") 
     options = {
         k: section[k] for k in ("occupied_threshold", "transit_outside_area", "air_over_obstacles") if k in section
     }
-    if "name" in section:
-        options["name"] = str(section["name"])
+    if "name" in section or "id" in section:
+        options["name"] = str(section.get("name", section.get("id")))
     mission = load_area(base / str(section["area"]), float(cell), origin, **options)
     extra = section.get("keep_out", [])
     if extra:

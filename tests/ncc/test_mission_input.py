@@ -138,3 +138,19 @@ def test_unknown_config_keys_and_extensions(tmp_path: Path) -> None:
         load_mission_toml(tmp_path / "x.toml")
     with pytest.raises(ConfigError, match="unknown area file type"):
         load_area(tmp_path / "area.shp")
+
+
+def test_agent_style_mission_table_is_accepted(tmp_path: Path) -> None:
+    (tmp_path / "a.map").write_text("type octile\nheight 2\nwidth 3\nmap\n...\n.@.\n")
+    (tmp_path / "m.toml").write_text(
+        '[mission]\nid = "quake"\narea = "a.map"\norigin_lat_deg = -34.6\norigin_lon_deg = -58.4\norigin_alt_m = 25\n'
+    )
+    m = load_mission_toml(tmp_path / "m.toml")
+    assert m.name == "quake"
+    assert m.origin == GeoOrigin(-34.6, -58.4, 25.0)
+    (tmp_path / "m.toml").write_text(
+        '[mission]\narea = "a.map"\norigin_lat_deg = 1.0\norigin_lon_deg = 2.0\n'
+        "origin = { lat_deg = 1.0, lon_deg = 2.0 }\n"
+    )
+    with pytest.raises(ConfigError, match="origin once"):
+        load_mission_toml(tmp_path / "m.toml")
