@@ -12,6 +12,7 @@ Everything runs on explicit loopback endpoints with multicast off, so nothing le
 
 from __future__ import annotations
 
+import importlib.util
 import subprocess
 import sys
 import threading
@@ -137,6 +138,9 @@ def run_demo(duration_s: float | None = None, quiet: bool = False, drone: bool =
             "segway-1": ("segway", "sim://", "start_x_m = 0.5\nstart_y_m = 0.5\n"),
             "segway-2": ("segway", "sim://", "start_x_m = 11.5\nstart_y_m = 0.5\nstart_yaw_rad = 3.14159\n"),
         }
+        if drone and importlib.util.find_spec("sarmesh.agents.drone.agent") is None:
+            say("no drone agent in this build: ground robots only")
+            drone = False
         if drone:
             robots["drone-1"] = (
                 "drone",
