@@ -18,7 +18,7 @@ from scipy.optimize import linear_sum_assignment
 
 from sarmesh.vision._types import F64Array
 from sarmesh.vision.calibration import StereoCalibration
-from sarmesh.vision.turning_function import TurningFunction, turning_distances
+from sarmesh.vision.turning_function import TurningFunction, curve_minima, distance_curves
 
 if TYPE_CHECKING:
     from sarmesh.vision.rig_geometry import RigGeometry
@@ -83,26 +83,69 @@ def match_objects(
 
     ``rig`` (the calibration's precomputed geometry) saves recomputing F and the inverse intrinsics.
     """
+    return match_objects_with_curves(
+        calib, left_patterns, right_patterns, left_centroids, right_centroids,
+        epipolar_tol_px=epipolar_tol_px, depth_range_m=depth_range_m, max_distance=max_distance, rig=rig,
+    )[0]  # fmt: skip
+
+
+def match_objects_with_curves(
+    calib: StereoCalibration,
+    left_patterns: Sequence[TurningFunction],
+    right_patterns: Sequence[TurningFunction],
+    left_centroids: F64Array,
+    right_centroids: F64Array,
+    *,
+    epipolar_tol_px: float = 4.0,
+    depth_range_m: tuple[float, float] = (0.2, 50.0),
+    max_distance: float = 0.6,
+    rig: RigGeometry | None = None,
+) -> tuple[list[ObjectMatch], F64Array]:
+    """:func:`match_objects`, plus each match's turning distance curve D(t) (K, N) for the vertex pairing.
+
+    Geometry gates first: shapes are compared only for the (few) combinations whose centroids are
+    epipolar-consistent and triangulate within the depth range, which is the same matching as
+    scoring every combination and masking afterwards.
+    """
     n, m = len(left_patterns), len(right_patterns)
+    n_samples = len(left_patterns[0].samples) if n else 0
+    none: tuple[list[ObjectMatch], F64Array] = ([], np.zeros((0, n_samples)))
     if n == 0 or m == 0:
-        return []
-    tm = turning_distances(left_patterns, right_patterns)
+        return none
     if rig is not None:
         epi = rig.epipolar_all(left_centroids, right_centroids)
-        depth = rig.depths_all(left_centroids, right_centroids)
     else:
         epi = epipolar_distances(calib, left_centroids, right_centroids)
-        depth = pair_depths(calib, left_centroids, right_centroids)
+    ii, jj = np.nonzero(epi <= epipolar_tol_px)
+    if len(ii) == 0:
+        return none
+    if rig is not None:
+        depth = rig.triangulate(left_centroids[ii], right_centroids[jj], strict=False)[:, 2]
+    else:
+        depth = pair_depths(calib, left_centroids, right_centroids)[ii, jj]
     with np.errstate(invalid="ignore"):
-        feasible = (epi <= epipolar_tol_px) & (depth >= depth_range_m[0]) & (depth <= depth_range_m[1])
-    feasible &= tm.distance <= max_distance
-    if not feasible.any():
-        return []
-    cost = tm.distance + 0.05 * (epi / epipolar_tol_px) ** 2
+        near = (depth >= depth_range_m[0]) & (depth <= depth_range_m[1])
+    ii, jj = ii[near], jj[near]
+    if len(ii) == 0:
+        return none
+    A = np.stack([left_patterns[i].samples for i in ii.tolist()])
+    B = np.stack([right_patterns[j].samples for j in jj.tolist()])
+    curves = distance_curves(A, B)
+    dist, shift = curve_minima(curves)
+    offset = A.mean(1) - B.mean(1)
+    good = dist <= max_distance
+    if not good.any():
+        return none
+    ii, jj, dist, shift, offset, curves = ii[good], jj[good], dist[good], shift[good], offset[good], curves[good]
     big = 1e6
-    rows, cols = linear_sum_assignment(np.where(feasible, cost, big))
-    return [
-        ObjectMatch(int(i), int(j), float(tm.distance[i, j]), float(tm.shift[i, j]), float(tm.offset[i, j]))
-        for i, j in zip(rows.tolist(), cols.tolist(), strict=True)
-        if feasible[i, j]
+    cost = np.full((n, m), big)
+    cost[ii, jj] = dist + 0.05 * (epi[ii, jj] / epipolar_tol_px) ** 2
+    rows, cols = linear_sum_assignment(cost)
+    slot = np.full((n, m), -1, np.int64)
+    slot[ii, jj] = np.arange(len(ii))
+    picked = slot[rows, cols]
+    picked = picked[picked >= 0]
+    matches = [
+        ObjectMatch(int(ii[c]), int(jj[c]), float(dist[c]), float(shift[c]), float(offset[c])) for c in picked.tolist()
     ]
+    return matches, curves[picked]

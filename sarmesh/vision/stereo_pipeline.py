@@ -22,16 +22,16 @@ from sarmesh.vision.binarization import Binarizer
 from sarmesh.vision.border_following import find_borders
 from sarmesh.vision.calibration import StereoCalibration
 from sarmesh.vision.image_checks import check_image, check_pair
-from sarmesh.vision.object_matching import ObjectMatch, match_objects
+from sarmesh.vision.object_matching import ObjectMatch, match_objects_with_curves
 from sarmesh.vision.rig_geometry import RigGeometry
 from sarmesh.vision.turning_function import (
     TurningFunction,
-    shift_candidates_many,
+    candidates_from_curves,
     turning_function,
-    turning_functions,
+    turning_functions_flat,
 )
-from sarmesh.vision.vertex_pairing import pair_vertices_many
-from sarmesh.vision.wide_hull import PolygonalBorder, polygonize_borders
+from sarmesh.vision.vertex_pairing import pair_vertices_flat
+from sarmesh.vision.wide_hull import PolygonalBorder, polygonize_borders_flat
 
 #: Stage names in the order of the paper's Table 1.
 STAGES = (
@@ -99,31 +99,49 @@ class StereoResult:
     timings: dict[str, float] = field(default_factory=dict)
 
 
-def _shoelace(borders: Sequence[I32Array]) -> tuple[F64Array, F64Array]:
-    """Areas (px²) and centroids (px) of the border polygons, vectorised over all borders."""
-    lengths = np.array([len(b) for b in borders])
-    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-    p = np.concatenate(borders).astype(np.float64)
-    nxt = np.arange(len(p)) + 1
-    nxt[np.cumsum(lengths) - 1] = starts
-    q = p[nxt]
-    cross = p[:, 0] * q[:, 1] - q[:, 0] * p[:, 1]
-    a2 = np.add.reduceat(cross, starts)
-    cx = np.add.reduceat((p[:, 0] + q[:, 0]) * cross, starts)
-    cy = np.add.reduceat((p[:, 1] + q[:, 1]) * cross, starts)
-    safe = np.where(np.abs(a2) > 1e-12, a2, 1.0)
-    return np.abs(a2) / 2, np.stack([cx / (3 * safe), cy / (3 * safe)], 1)
+@dataclass(frozen=True)
+class _Knots:
+    """Closed polygons on one axis for :func:`_along`: polygon k's vertex at arc length λ sits at k + λ,
+    its first vertex again just below k + 1. ``vertices`` (V, 2) and ``starts`` (K,) are the polygons
+    concatenated."""
+
+    x: F64Array
+    u: F64Array
+    v: F64Array
+    vertices: F64Array
+    starts: npt.NDArray[np.int64]
+
+    @staticmethod
+    def of(polygons: Sequence[F64Array], lams: Sequence[F64Array]) -> _Knots:
+        k = len(polygons)
+        counts = np.fromiter((len(p) for p in polygons), np.int64, k)
+        verts = np.concatenate(polygons)
+        ends = np.cumsum(counts)
+        starts = ends - counts
+        owner = np.repeat(np.arange(k), counts)
+        pos = np.arange(len(verts)) + owner
+        x = np.empty(len(verts) + k)
+        uv = np.empty((len(verts) + k, 2))
+        x[pos] = np.concatenate(lams) + owner
+        uv[pos] = verts
+        closing = ends + np.arange(k)
+        x[closing] = (1.0 - 1e-12) + np.arange(k)
+        uv[closing] = verts[starts]
+        return _Knots(x, uv[:, 0].copy(), uv[:, 1].copy(), verts, starts)
 
 
-def _along_many(polygons: Sequence[F64Array], lams: Sequence[F64Array], at: F64Array) -> F64Array:
-    """Points (K, 2) along closed polygons: ``at = k + λ`` asks for normalised arc length λ on polygon k."""
-    xs, ys, ks = [], [], []
-    for k, (v, lam) in enumerate(zip(polygons, lams, strict=True)):
-        ks.append(np.concatenate([lam, [1.0 - 1e-12]]) + k)
-        xs.append(np.concatenate([v[:, 0], v[:1, 0]]))
-        ys.append(np.concatenate([v[:, 1], v[:1, 1]]))
-    knots = np.concatenate(ks)
-    return np.stack([np.interp(at, knots, np.concatenate(xs)), np.interp(at, knots, np.concatenate(ys))], 1)
+def _along(knots: _Knots, at: F64Array) -> F64Array:
+    out = np.empty((len(at), 2))
+    out[:, 0] = np.interp(at, knots.x, knots.u)
+    out[:, 1] = np.interp(at, knots.x, knots.v)
+    return out
+
+
+def _pattern_vertices(poly: PolygonalBorder, pattern: TurningFunction) -> F64Array:
+    """The refined polygon vertices the pattern was computed from (degenerate edges dropped)."""
+    if len(pattern.vertex_ids) == len(poly.refined):
+        return poly.refined
+    return poly.refined[pattern.vertex_ids]
 
 
 @dataclass(frozen=True)
@@ -224,8 +242,9 @@ class StereoPipeline:
         all_borders = [b for s in segs for b in s.borders]
         if not all_borders:
             return [_empty_objects() for _ in segs]
-        polygons = polygonize_borders(all_borders, self.config.eps_px)
-        patterns = turning_functions([p.refined for p in polygons])
+        layers = [k for k, s in enumerate(segs) for _ in s.borders]
+        polygons, refined, counts = polygonize_borders_flat(all_borders, self.config.eps_px, layers=layers)
+        patterns = turning_functions_flat(refined, counts)
         out = []
         start = 0
         for s in segs:
@@ -283,94 +302,106 @@ class StereoPipeline:
         timings["patterns_right"] = t_shapes * (1.0 - share)
         t0 = time.perf_counter()
         cfg = self.config
-        matches = match_objects(
+        matches, curves = match_objects_with_curves(
             self.calib, a.patterns, b.patterns, a.centroids, b.centroids,
             epipolar_tol_px=cfg.epipolar_tol_px, depth_range_m=cfg.depth_range_m,
             max_distance=cfg.max_shape_distance, rig=self.rig,
         )  # fmt: skip
         t1 = time.perf_counter()
-        paired = self._pair_all(a, b, matches)
-        t2 = time.perf_counter()
-        objects = self._triangulate(a, b, paired)
-        t3 = time.perf_counter()
+        objects: list[StereoObject] = []
+        t2 = t3 = t1
+        if matches:
+            paired = self._pair_all(a, b, matches, curves)
+            t2 = time.perf_counter()
+            objects = self._triangulate(a, b, paired)
+            t3 = time.perf_counter()
         timings.update(matching=t1 - t0, pairing=t2 - t1, triangulation=t3 - t2)
         return StereoResult(a, b, objects, timings)
 
-    def _pair_all(
-        self, a: ImageObjects, b: ImageObjects, matches: list[ObjectMatch]
-    ) -> list[tuple[ObjectMatch, npt.NDArray[np.int64], F64Array, F64Array]]:
+    def _pair_all(self, a: ImageObjects, b: ImageObjects, matches: list[ObjectMatch], curves: F64Array) -> _Paired:
         """Homologous vertices of every matched object, each at the start shift the geometry confirms.
 
         A symmetric shape (square, hexagon, star) has several equally good start shifts; for every
-        local minimum of D(t) near the best, 16 points spread along the right polygon are mapped onto
-        the left one and the shift whose probe pairs lie closest to their epipolar lines wins. All
-        candidates of all objects are scored in one vectorised pass.
+        local minimum of D(t) (the matching's curves) near the best, 16 points spread along the right
+        polygon are mapped onto the left one and the shift whose probe pairs lie closest to their
+        epipolar lines wins. All candidates of all objects are scored in one vectorised pass.
         """
-        if not matches:
-            return []
         cfg = self.config
         pas = [a.patterns[m.left] for m in matches]
         pbs = [b.patterns[m.right] for m in matches]
-        vas = [a.polygons[m.left].refined[p.vertex_ids] for m, p in zip(matches, pas, strict=True)]
-        vbs = [b.polygons[m.right].refined[p.vertex_ids] for m, p in zip(matches, pbs, strict=True)]
-        k_idx, shifts, offsets = shift_candidates_many(pas, pbs)
-        n_probe = 16
-        probe = np.arange(n_probe) / n_probe
-        qb = (k_idx[:, None] + probe[None, :]).reshape(-1)
-        qa = (k_idx[:, None] + (probe[None, :] + shifts[:, None]) % 1.0).reshape(-1)
-        uv_b = _along_many(vbs, [p.lam for p in pbs], qb)
-        uv_a = _along_many(vas, [p.lam for p in pas], qa)
-        err = np.median(self.rig.epipolar_paired(uv_a, uv_b).reshape(-1, n_probe), axis=1)
-        order = np.lexsort((err, k_idx))
-        first = order[np.searchsorted(k_idx[order], np.arange(len(matches)))]
-        all_pairs = pair_vertices_many(
-            pas, pbs, shifts[first], offsets[first], tol_arc=cfg.tol_arc, tol_turn=cfg.tol_turn
-        )
-        return [
-            (m, pairs, vas[k][pairs[:, 0]], vbs[k][pairs[:, 1]])
-            for k, (m, pairs) in enumerate(zip(matches, all_pairs, strict=True))
-        ]
+        polys_a = [_pattern_vertices(a.polygons[m.left], p) for m, p in zip(matches, pas, strict=True)]
+        polys_b = [_pattern_vertices(b.polygons[m.right], p) for m, p in zip(matches, pbs, strict=True)]
+        k_idx, shifts, offsets = candidates_from_curves(curves, np.array([m.offset for m in matches]))
+        n_cand = np.bincount(k_idx, minlength=len(matches))
+        if n_cand.max() > 1:
+            # Only objects with several candidate shifts need the geometric check.
+            multi = n_cand[k_idx] > 1
+            km, sm = k_idx[multi], shifts[multi]
+            ka = _Knots.of(polys_a, [p.lam for p in pas])
+            kb = _Knots.of(polys_b, [p.lam for p in pbs])
+            n_probe = 16
+            probe = np.arange(n_probe) / n_probe
+            qb = (km[:, None] + probe[None, :]).reshape(-1)
+            qa = (km[:, None] + (probe[None, :] + sm[:, None]) % 1.0).reshape(-1)
+            # The median of the 16 probe distances (the middle two after a sort: np.median is slower).
+            dist = np.sort(self.rig.epipolar_paired(_along(ka, qa), _along(kb, qb)).reshape(-1, n_probe), axis=1)
+            err = np.zeros(len(k_idx))
+            err[multi] = 0.5 * (dist[:, n_probe // 2 - 1] + dist[:, n_probe // 2])
+            order = np.lexsort((err, k_idx))
+            first = order[np.searchsorted(k_idx[order], np.arange(len(matches)))]
+        else:
+            first = np.arange(len(matches))  # one candidate each, in match order
+        count_a = np.fromiter((len(v) for v in polys_a), np.int64, len(polys_a))
+        count_b = np.fromiter((len(v) for v in polys_b), np.int64, len(polys_b))
+        owner, ia, jb = pair_vertices_flat(
+            np.concatenate([p.lam for p in pas]), np.concatenate([p.kappa for p in pas]), count_a,
+            np.concatenate([p.lam for p in pbs]), np.concatenate([p.kappa for p in pbs]), count_b,
+            shifts[first], offsets[first], tol_arc=cfg.tol_arc, tol_turn=cfg.tol_turn,
+        )  # fmt: skip
+        start_a = np.cumsum(count_a) - count_a
+        start_b = np.cumsum(count_b) - count_b
+        uv_a = np.concatenate(polys_a)[start_a[owner] + ia]
+        uv_b = np.concatenate(polys_b)[start_b[owner] + jb]
+        return _Paired(matches, owner, np.stack([ia, jb], 1), uv_a, uv_b)
 
-    def _triangulate(
-        self,
-        a: ImageObjects,
-        b: ImageObjects,
-        paired: list[tuple[ObjectMatch, npt.NDArray[np.int64], F64Array, F64Array]],
-    ) -> list[StereoObject]:
-        if not paired:
-            return []
+    def _triangulate(self, a: ImageObjects, b: ImageObjects, paired: _Paired) -> list[StereoObject]:
         cfg = self.config
-        ca = np.stack([a.centroids[m.left] for m, *_ in paired])
-        cb = np.stack([b.centroids[m.right] for m, *_ in paired])
-        counts = [len(p[1]) for p in paired]
-        all_a = np.concatenate([p[2] for p in paired]) if sum(counts) else np.zeros((0, 2))
-        all_b = np.concatenate([p[3] for p in paired]) if sum(counts) else np.zeros((0, 2))
+        matches = paired.matches
+        left = np.fromiter((m.left for m in matches), np.int64, len(matches))
+        right = np.fromiter((m.right for m in matches), np.int64, len(matches))
+        nc = len(matches)
         # Centroids and vertices in one batch: the per-call overhead dominates at this size.
-        both = self.rig.triangulate(np.vstack([ca, all_a]), np.vstack([cb, all_b]))
-        centres, pts = both[: len(ca)], both[len(ca) :]
+        both = self.rig.triangulate(
+            np.concatenate([a.centroids[left], paired.uv_a]), np.concatenate([b.centroids[right], paired.uv_b])
+        )
+        centres, pts = both[:nc], both[nc:]
         covs = self.rig.covariance(centres, cfg.sigma_px)
         # Reject pairs off the epipolar line or far from the object's depth (a wrong vertex pairing).
-        epi = self.rig.epipolar_paired(all_a, all_b)
-        owner_depth = np.repeat(centres[:, 2], counts)
+        epi = self.rig.epipolar_paired(paired.uv_a, paired.uv_b)
+        owner_depth = centres[paired.owner, 2]
         good = (epi <= cfg.pair_epipolar_tol_px) & (np.abs(pts[:, 2] - owner_depth) <= cfg.pair_depth_tol * owner_depth)
+        # Too few consistent pairs: that object's vertex pairing is not trustworthy, keep none.
+        enough = np.bincount(paired.owner[good], minlength=nc) >= cfg.min_pairs
+        good &= enough[paired.owner]
+        pairs, uv_a, uv_b, pts = paired.pairs[good], paired.uv_a[good], paired.uv_b[good], pts[good]
+        cuts = np.searchsorted(paired.owner[good], np.arange(nc + 1)).tolist()
         out = []
-        start = 0
-        for k, ((m, pairs, uv_a, uv_b), n) in enumerate(zip(paired, counts, strict=True)):
-            g = good[start : start + n]
-            start += n
-            if g.sum() < cfg.min_pairs:
-                g = np.zeros_like(g)  # too few consistent pairs: the vertex pairing is not trustworthy
+        for k, m in enumerate(matches):
+            s, e = cuts[k], cuts[k + 1]
+            sl = slice(s, e)
             out.append(
-                StereoObject(
-                    m.left,
-                    m.right,
-                    m.distance,
-                    pairs[g],
-                    uv_a[g],
-                    uv_b[g],
-                    pts[start - n : start][g],
-                    centres[k],
-                    covs[k],
-                )
+                StereoObject(m.left, m.right, m.distance, pairs[sl], uv_a[sl], uv_b[sl], pts[sl], centres[k], covs[k])
             )
         return out
+
+
+@dataclass(frozen=True)
+class _Paired:
+    """Homologous vertices of all matched objects: owner (P,) = index into ``matches``, ordered by owner;
+    vertex index pairs (P, 2); their pixels in each image (P, 2)."""
+
+    matches: list[ObjectMatch]
+    owner: npt.NDArray[np.int64]
+    pairs: npt.NDArray[np.int64]
+    uv_a: F64Array
+    uv_b: F64Array

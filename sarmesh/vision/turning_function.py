@@ -144,19 +144,38 @@ def turning_functions(polygons: Sequence[F64Array], n_samples: int = N_SAMPLES) 
     if not polygons:
         return []
     polys = [np.asarray(p, np.float64).reshape(-1, 2) for p in polygons]
-    counts = np.array([len(p) for p in polys], np.int64)
-    out: list[TurningFunction | None] = [None] * len(polys)
+    counts = np.fromiter((len(p) for p in polys), np.int64, len(polys))
+    return turning_functions_flat(np.concatenate(polys), counts, n_samples)
+
+
+def turning_functions_flat(
+    V: F64Array, counts: npt.NDArray[np.int64], n_samples: int = N_SAMPLES
+) -> list[TurningFunction | None]:
+    """:func:`turning_functions` for polygons given concatenated: vertices ``V`` (sum(counts), 2)."""
+    out: list[TurningFunction | None] = [None] * len(counts)
+    if len(counts) == 0:
+        return out
     ok_poly = counts >= 3
-    V = np.concatenate(polys)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    owner = np.repeat(np.arange(len(polys)), counts)
-    local = np.arange(len(V)) - starts[owner]
-    nxt = starts[owner] + (local + 1) % np.maximum(counts[owner], 1)
-    prv = starts[owner] + (local - 1) % np.maximum(counts[owner], 1)
+    if not ok_poly.any():
+        return out
+    ends_v = np.cumsum(counts)
+    starts = ends_v - counts
+    # Polygons with fewer than three vertices are left out of the batch (and stay None).
+    if not ok_poly.all():
+        keep = np.repeat(ok_poly, counts)
+        for k, r in zip(
+            np.nonzero(ok_poly)[0].tolist(), turning_functions_flat(V[keep], counts[ok_poly], n_samples), strict=True
+        ):
+            out[k] = r
+        return out
+    owner = np.repeat(np.arange(len(counts)), counts)
+    nxt = np.arange(1, len(V) + 1)
+    nxt[ends_v - 1] = starts
+    prv = np.arange(-1, len(V) - 1)
+    prv[starts] = ends_v - 1
     edges = V[nxt] - V
     length = np.hypot(edges[:, 0], edges[:, 1])
-    degenerate = np.zeros(len(polys), bool)
-    np.logical_or.at(degenerate, owner, ~(length > 1e-9) | ~np.isfinite(length))
+    degenerate = np.add.reduceat((~(length > 1e-9)).astype(np.int64), starts) > 0  # NaN counts as degenerate
     heading = np.arctan2(edges[:, 1], edges[:, 0])
     turn = (heading - heading[prv] + np.pi) % TWO_PI - np.pi
     total = np.add.reduceat(turn, starts)
@@ -171,7 +190,7 @@ def turning_functions(polygons: Sequence[F64Array], n_samples: int = N_SAMPLES) 
     kappa = ck - ck[starts][owner]
     # Bin averages for all polygons at once: polygon k lives on [k, k+1) of one global axis, and the
     # integral of κ keeps running across polygons so the knots stay continuous.
-    p = len(polys)
+    p = len(counts)
     knot_x = np.empty(len(V) + p)
     knot_k = np.empty(len(V) + p)
     pos = np.arange(len(V)) + owner
@@ -186,16 +205,18 @@ def turning_functions(polygons: Sequence[F64Array], n_samples: int = N_SAMPLES) 
     at = np.interp(grid, knot_x, integral).reshape(p, n_samples + 1)
     centres = (np.arange(n_samples) + 0.5) / n_samples
     samples = np.diff(at, axis=1) * n_samples - TWO_PI * centres[None, :]
-    good = ok_poly & ~degenerate & simple
+    good = (ok_poly & ~degenerate & simple).tolist()
+    ids = np.arange(int(counts.max()), dtype=np.int64)
+    bounds = starts.tolist()
+    bounds.append(len(V))
+    per = perimeter.tolist()
     for k in range(p):
+        s, e = bounds[k], bounds[k + 1]
         if good[k]:
-            s, e = int(starts[k]), int(starts[k] + counts[k])
-            out[k] = TurningFunction(
-                lam[s:e], kappa[s:e], samples[k], float(perimeter[k]), np.arange(counts[k], dtype=np.int64)
-            )
-        elif ok_poly[k]:
+            out[k] = TurningFunction(lam[s:e], kappa[s:e], samples[k], per[k], ids[: e - s])
+        else:
             try:
-                out[k] = turning_function(polys[k], n_samples)
+                out[k] = turning_function(V[s:e], n_samples)
             except VisionError:
                 out[k] = None
     return out
@@ -230,29 +251,59 @@ def shift_candidates(
     return out
 
 
+def distance_curves(A: F64Array, B: F64Array) -> F64Array:
+    """D(t) at every bin shift for the sample rows (A[k], B[k]): (K, N), one batched FFT (see module doc)."""
+    n = A.shape[1]
+    corr = np.fft.irfft(np.fft.rfft(A, axis=1) * np.conj(np.fft.rfft(B, axis=1)), n=n, axis=1) / n
+    ma, mb = A.mean(1), B.mean(1)
+    return np.asarray(((A**2).mean(1) + (B**2).mean(1) - (ma - mb) ** 2)[:, None] - 2.0 * corr, np.float64)
+
+
+def curve_minima(d: F64Array) -> tuple[F64Array, F64Array]:
+    """Distance and start shift at the global minimum of each D(t) row, refined below a bin by a parabola
+    (the values :func:`turning_distances` reports)."""
+    n = d.shape[1]
+    rows = np.arange(len(d))
+    s = d.argmin(axis=1)
+    d0, dm, dp = d[rows, s], d[rows, (s - 1) % n], d[rows, (s + 1) % n]
+    curv = dm - 2 * d0 + dp
+    frac = np.where(curv > 1e-12, 0.5 * (dm - dp) / np.where(curv > 1e-12, curv, 1.0), 0.0)
+    frac = np.clip(frac, -0.5, 0.5)
+    dist = np.maximum(d0 - 0.25 * (dm - dp) * frac, 0.0)
+    shift = ((s + frac) / n) % 1.0
+    return dist, np.where(shift >= 1.0, 0.0, shift)
+
+
 def shift_candidates_many(
     a: Sequence[TurningFunction], b: Sequence[TurningFunction], *, slack: float = 0.05, max_candidates: int = 8
 ) -> tuple[npt.NDArray[np.int64], F64Array, F64Array]:
     """:func:`shift_candidates` for pattern pairs (a[k], b[k]) at once: (pair index, shift, offset) arrays."""
     A, B = _stack(a), _stack(b)
-    n = A.shape[1]
-    corr = np.fft.irfft(np.fft.rfft(A, axis=1) * np.conj(np.fft.rfft(B, axis=1)), n=n, axis=1) / n
-    ma, mb = A.mean(1), B.mean(1)
-    d = ((A**2).mean(1) + (B**2).mean(1) - (ma - mb) ** 2)[:, None] - 2.0 * corr
-    left, right = np.roll(d, 1, axis=1), np.roll(d, -1, axis=1)
-    is_min = (d <= left) & (d < right)
+    return candidates_from_curves(
+        distance_curves(A, B), A.mean(1) - B.mean(1), slack=slack, max_candidates=max_candidates
+    )
+
+
+def candidates_from_curves(
+    d: F64Array, offsets: F64Array, *, slack: float = 0.05, max_candidates: int = 8
+) -> tuple[npt.NDArray[np.int64], F64Array, F64Array]:
+    """:func:`shift_candidates_many` from precomputed D(t) rows ``d`` (K, N) and turn ``offsets`` (K,)."""
+    n = d.shape[1]
+    ring = np.concatenate([d[:, -1:], d, d[:, :1]], axis=1)  # each row with its wrap-around neighbours
+    is_min = (d <= ring[:, :-2]) & (d < ring[:, 2:])
     best = np.where(is_min, d, np.inf).min(axis=1)
     is_min &= d <= (best + slack + 0.5 * best)[:, None]
     # Keep each pair's global minimum even on a perfectly flat curve.
     is_min[np.arange(len(d)), d.argmin(axis=1)] = True
     k, s = np.nonzero(is_min)
-    # At most max_candidates per pair, the lowest first: rank the few minima within each pair.
-    by_d = np.lexsort((d[k, s], k))
-    rank = np.arange(len(by_d)) - np.searchsorted(k[by_d], k[by_d])
-    keep = np.sort(by_d[rank < max_candidates])
-    k, s = k[keep], s[keep]
+    if np.bincount(k).max() > max_candidates:
+        # At most max_candidates per pair, the lowest first: rank the few minima within each pair.
+        by_d = np.lexsort((d[k, s], k))
+        rank = np.arange(len(by_d)) - np.searchsorted(k[by_d], k[by_d])
+        keep = np.sort(by_d[rank < max_candidates])
+        k, s = k[keep], s[keep]
     dm, d0, dp = d[k, (s - 1) % n], d[k, s], d[k, (s + 1) % n]
     curv = dm - 2 * d0 + dp
     frac = np.clip(np.where(curv > 1e-12, 0.5 * (dm - dp) / np.where(curv > 1e-12, curv, 1.0), 0.0), -0.5, 0.5)
     shift = ((s + frac) / n) % 1.0
-    return k.astype(np.int64), np.where(shift >= 1.0, 0.0, shift), (ma - mb)[k]
+    return k.astype(np.int64), np.where(shift >= 1.0, 0.0, shift), np.asarray(offsets, np.float64)[k]

@@ -67,50 +67,84 @@ def pair_vertices_many(
     tol_arc: float = 0.05,
     tol_turn: float = 0.05,
 ) -> list[npt.NDArray[np.int64]]:
-    """:func:`pair_vertices` for the pattern pairs (a[k], b[k]) at once (the same pairs, one numpy pass).
-
-    Candidates of all objects are tested on padded arrays; only the greedy choice among the few that
-    pass the tolerance runs in Python.
-    """
+    """:func:`pair_vertices` for the pattern pairs (a[k], b[k]) at once (the same pairs, one numpy pass)."""
     K = len(a)
     if K == 0:
         return []
-    na = np.array([len(p.lam) for p in a])
-    nb = np.array([len(p.lam) for p in b])
+    owner, ia, jb = pair_vertices_flat(
+        np.concatenate([p.lam for p in a]), np.concatenate([p.kappa for p in a]),
+        np.array([len(p.lam) for p in a], np.int64),
+        np.concatenate([p.lam for p in b]), np.concatenate([p.kappa for p in b]),
+        np.array([len(p.lam) for p in b], np.int64),
+        shifts, offsets, tol_arc=tol_arc, tol_turn=tol_turn,
+    )  # fmt: skip
+    cuts = np.searchsorted(owner, np.arange(K + 1)).tolist()
+    pairs = np.stack([ia, jb], 1)
+    return [pairs[cuts[k] : cuts[k + 1]] for k in range(K)]
+
+
+def pair_vertices_flat(
+    lam_a: F64Array,
+    kappa_a: F64Array,
+    count_a: npt.NDArray[np.int64],
+    lam_b: F64Array,
+    kappa_b: F64Array,
+    count_b: npt.NDArray[np.int64],
+    shifts: Sequence[float] | F64Array,
+    offsets: Sequence[float] | F64Array,
+    *,
+    tol_arc: float = 0.05,
+    tol_turn: float = 0.05,
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+    """:func:`pair_vertices_many` on the patterns' vertices concatenated (``count_*`` per pattern):
+    (pair k, vertex i of a[k], vertex j of b[k]) arrays ordered by k, then i.
+
+    Candidates of all pairs are tested on padded arrays; only the greedy choice among the few that
+    pass the tolerance runs in Python.
+    """
+    K = len(count_a)
+    if K == 0:
+        empty = np.zeros(0, np.int64)
+        return empty, empty.copy(), empty.copy()
+    na, nb = np.asarray(count_a, np.int64), np.asarray(count_b, np.int64)
     va, vb = int(na.max()), int(nb.max())
-    la = np.full((K, va), np.nan)
-    ka = np.full((K, va), np.nan)
-    lb = np.full((K, vb), np.nan)
-    kb = np.full((K, vb), np.nan)
-    for k in range(K):
-        la[k, : na[k]] = a[k].lam
-        ka[k, : na[k]] = a[k].kappa
-        lb[k, : nb[k]] = b[k].lam
-        kb[k, : nb[k]] = b[k].kappa
+
+    def padded(values: F64Array, counts: npt.NDArray[np.int64], width: int) -> F64Array:
+        start = np.zeros(K, np.int64)
+        np.cumsum(counts[:-1], out=start[1:])
+        col = np.arange(width)
+        at = np.minimum(start[:, None] + col[None, :], len(values) - 1)
+        return np.where(col[None, :] < counts[:, None], values[at], np.nan)
+
+    la, ka = padded(lam_a, na, va), padded(kappa_a, na, va)
     sh = np.asarray(shifts, np.float64)[:, None]
-    lb += sh
-    kb += TWO_PI * sh
+    lb = padded(lam_b, nb, vb) + sh
+    kb = padded(kappa_b, nb, vb) + TWO_PI * sh
     kb += np.asarray(offsets, np.float64)[:, None]
-    reps = np.array([-1.0, 0.0, 1.0])[None, :, None]
-    la3 = (la[:, None, :] + reps).reshape(K, -1)  # (K, 3 va), one period either side
-    ka3 = (ka[:, None, :] + TWO_PI * reps).reshape(K, -1)
-    dl = np.abs(la3[:, :, None] - lb[:, None, :]) / tol_arc
-    dk = np.abs(ka3[:, :, None] - kb[:, None, :]) / tol_turn
+    # Compare a one period either side too (windows straddling λ = 0 or 1): with tol_arc < 1/2 only the
+    # period nearest in λ can pass, so pick it per combination instead of testing all three.
+    gap = lb[:, None, :] - la[:, :, None]  # (K, va, vb)
     with np.errstate(invalid="ignore"):
+        rep = np.clip(np.rint(gap), -1.0, 1.0)
+        dl = np.abs(gap - rep) / tol_arc
+        dk = np.abs(ka[:, :, None] + TWO_PI * rep - kb[:, None, :]) / tol_turn
         ok = (dl < 1.0) & (dk < 1.0)
-    kk, r, c = np.nonzero(ok)
-    score = dl[kk, r, c] ** 2 + dk[kk, r, c] ** 2
-    order = np.lexsort((score, kk))
-    ia = (r % va)[order].tolist()
-    jb = c[order].tolist()
-    owner = kk[order].tolist()
-    used_a: set[tuple[int, int]] = set()
-    used_b: set[tuple[int, int]] = set()
-    found: list[list[tuple[int, int]]] = [[] for _ in range(K)]
-    for k, i, j in zip(owner, ia, jb, strict=True):
-        if (k, i) in used_a or (k, j) in used_b:
+    kk, ii, c = np.nonzero(ok)
+    score = dl[kk, ii, c] ** 2 + dk[kk, ii, c] ** 2
+    # Best first; ties in the order of the three-period layout (period, then vertex of a, then of b).
+    r = (rep[kk, ii, c].astype(np.int64) + 1) * va + ii
+    ikey = kk * va + ii
+    jkey = kk * vb + c
+    order = np.lexsort((c, r, score, kk))
+    used_a: set[int] = set()
+    used_b: set[int] = set()
+    found: list[int] = []
+    for n, ka_, kb_ in zip(order.tolist(), ikey[order].tolist(), jkey[order].tolist(), strict=True):
+        if ka_ in used_a or kb_ in used_b:
             continue
-        used_a.add((k, i))
-        used_b.add((k, j))
-        found[k].append((i, j))
-    return [np.asarray(sorted(f), np.int64).reshape(-1, 2) for f in found]
+        used_a.add(ka_)
+        used_b.add(kb_)
+        found.append(n)
+    pick = np.asarray(found, np.int64)
+    pick = pick[np.lexsort((ii[pick], kk[pick]))]
+    return kk[pick], ii[pick], c[pick]

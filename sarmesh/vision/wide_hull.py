@@ -22,6 +22,7 @@ by up to ~eps px are pulled back onto the true corner). Triangulation uses those
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -107,7 +108,13 @@ def _runs(
     points: F64Array, offsets: I64Array, lengths: I64Array, width: float, max_run: int, which: I64Array | None = None
 ) -> I64Array:
     """For every thinned point (or those in ``which``), how many points ahead (1..max_run) its run may
-    reach within ``width``."""
+    reach within ``width``.
+
+    Works in chord-scaled units (cross and dot products with the unnormalised chord), so a point is in
+    the strip when ``|cross| <= width * L`` and within ``width`` of the chord segment when
+    ``cross² + overshoot² <= width² L²``. Arrays are laid out (run point, chord end, start point): numpy
+    reduces over a short leading axis many times faster than over a short trailing one.
+    """
     m = len(points)
     contour = np.repeat(np.arange(len(lengths)), lengths)
     pos = np.arange(m) - offsets[contour]
@@ -115,77 +122,162 @@ def _runs(
         contour, pos = contour[which], pos[which]
     clen = lengths[contour]
     k = np.arange(max_run + 1)
-    J = offsets[contour][:, None] + (pos[:, None] + k[None, :]) % clen[:, None]
-    P = points[J]  # (m, W+1, 2)
-    rel = P - P[:, :1, :]
-    chord = rel[:, 1:, :]  # (m, W, 2): chord to each candidate end
-    length = np.hypot(chord[..., 0], chord[..., 1])
-    safe = np.where(length > 1e-9, length, 1.0)
-    ux, uy = chord[..., 0] / safe, chord[..., 1] / safe
-    # perp[s, w, k]: signed distance of point k of the run to chord w; along: position on the chord.
-    perp = ux[:, :, None] * rel[:, None, :, 1] - uy[:, :, None] * rel[:, None, :, 0]
-    along = ux[:, :, None] * rel[:, None, :, 0] + uy[:, :, None] * rel[:, None, :, 1]
-    inside = k[None, None, :] <= (k[1:])[None, :, None]
-    perp = np.where(inside, perp, 0.0)
-    over = np.where(inside, np.maximum(np.maximum(-along, along - length[:, :, None]), 0.0), 0.0)
-    thick = perp.max(axis=2) - perp.min(axis=2)
-    far2 = (perp * perp + over * over).max(axis=2)
-    ok = (thick <= width) & (far2 <= width * width) & (length > 1e-9)
-    ok &= k[None, 1:] < clen[:, None]
-    ok[:, 0] = True
-    return np.asarray(np.logical_and.accumulate(ok, axis=1).sum(axis=1), np.int64)
+    J = offsets[contour][None, :] + (pos[None, :] + k[:, None]) % clen[None, :]
+    P = points[J]  # (W+1, m, 2)
+    x = P[:, :, 0] - P[:1, :, 0]
+    y = P[:, :, 1] - P[:1, :, 1]
+    cx, cy = x[1:], y[1:]  # chord to each candidate end (W, m)
+    L2 = cx * cx + cy * cy
+    # Only points 0..w+1 belong to the run ending at candidate w: zero the others (0 is inside anyway).
+    inside = (k[:, None] <= k[None, 1:])[:, :, None]  # (W+1, W, 1)
+    cross = np.where(inside, cx[None] * y[:, None] - cy[None] * x[:, None], 0.0)  # perp · L, (W+1, W, m)
+    dot = cx[None] * x[:, None] + cy[None] * y[:, None]  # along · L
+    over = np.where(inside, np.maximum(np.maximum(-dot, dot - L2[None]), 0.0), 0.0)  # overshoot · L
+    thick = cross.max(axis=0) - cross.min(axis=0)
+    far2 = (cross * cross + over * over).max(axis=0)
+    w2L2 = (width * width) * L2
+    ok = (thick * thick <= w2L2) & (far2 <= w2L2 * L2) & (L2 > 1e-18)
+    ok &= k[1:, None] < clen[None, :]
+    ok[0] = True
+    return np.asarray(np.logical_and.accumulate(ok, axis=0).sum(axis=0), np.int64)
 
 
-def _thin_indices(borders: Sequence[I32Array], delta: float) -> list[I64Array]:
-    """Per border, ascending indices of its ``approxPolyDP`` points (always including the start, 0)."""
-    lengths = np.array([len(b) for b in borders], np.int64)
-    offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-    allpts = np.concatenate(borders).astype(np.int64)
-    span = int(allpts.max()) + 2
-    bid = np.repeat(np.arange(len(borders)), lengths)
-    keys = (bid * span + allpts[:, 1]) * span + allpts[:, 0]
-    thin = [cv2.approxPolyDP(b.reshape(-1, 1, 2), delta, True).reshape(-1, 2) for b in borders]
-    tbid = np.repeat(np.arange(len(borders)), [len(t) for t in thin])
-    tpts = np.concatenate(thin).astype(np.int64)
-    tkeys = (tbid * span + tpts[:, 1]) * span + tpts[:, 0]
-    order = np.argsort(keys, kind="stable")
-    sk = keys[order]
-    glob = order[np.minimum(np.searchsorted(sk, tkeys), len(sk) - 1)]
-    local = glob - offsets[tbid]
-    dup = sk[1:] == sk[:-1]
-    if dup.any():
-        # A pixel visited twice (a one-pixel-wide part): walk those chains to keep the visiting order.
-        for k in np.unique(bid[order[1:][dup]]).tolist():
-            chain = keys[offsets[k] : offsets[k] + lengths[k]]
-            found, j = [], 0
-            for key in tkeys[tbid == k].tolist():
-                while chain[j] != key:
-                    j = (j + 1) % len(chain)
-                found.append(j)
-            local[tbid == k] = found
-    combined = np.unique(
-        np.concatenate([tbid * (lengths.max() + 1) + local, np.arange(len(borders)) * (lengths.max() + 1)])
-    )
-    cb = combined // (lengths.max() + 1)
-    cl = combined % (lengths.max() + 1)
-    cuts = np.searchsorted(cb, np.arange(1, len(borders)))
-    return [np.asarray(p, np.int64) for p in np.split(cl, cuts)]
+@dataclass(frozen=True)
+class _Flat:
+    """All borders of a batch in one array: points (N, 2) int32, per-border ``offsets`` and ``lengths``."""
+
+    points: I32Array
+    offsets: I64Array
+    lengths: I64Array
+
+    @staticmethod
+    def of(borders: Sequence[I32Array]) -> _Flat:
+        lengths = np.fromiter((len(b) for b in borders), np.int64, len(borders))
+        offsets = np.zeros(len(borders), np.int64)
+        np.cumsum(lengths[:-1], out=offsets[1:])
+        return _Flat(np.concatenate(borders), offsets, lengths)
+
+
+_scratch = threading.local()
+
+
+def _index_image(h: int, w: int) -> npt.NDArray[np.int32]:
+    """A per-thread (h, w) int32 scratch image, reused between frames (never cleared: callers read
+    only pixels they have just written)."""
+    buf: npt.NDArray[np.int32] | None = getattr(_scratch, "index", None)
+    if buf is None or len(buf) < h * w:
+        buf = np.empty(max(h * w, 640 * 480), np.int32)
+        _scratch.index = buf
+    return buf[: h * w].reshape(h, w)
+
+
+def _thin_indices(
+    borders: Sequence[I32Array], flat: _Flat, delta: float, layers: I64Array | None = None
+) -> tuple[I64Array, I64Array]:
+    """The ``approxPolyDP`` points of every border as (border id, index into the border), sorted by
+    border then index, each border's start (index 0) included.
+
+    The thinned points are border pixels; an index image (pixel → its position in the batch) maps
+    them back in one gather. A pixel claimed twice (a one-pixel-wide part visited twice, or borders
+    of the two images crossing) is ambiguous there; only borders with a thinned point on such a pixel
+    walk their chain to keep the visiting order.
+    """
+    nb = len(borders)
+    pts = flat.points
+    n = len(pts)
+    xs, ys = pts[:, 0], pts[:, 1]
+    band = int(ys.max()) + 1
+    h = band
+    if layers is not None:
+        # Borders of different images may cross: each image gets its own band of rows.
+        ys = ys + np.repeat(layers * band, flat.lengths)
+        h = band * (int(layers.max()) + 1)
+    index = _index_image(h, int(xs.max()) + 1)
+    gidx = np.arange(n, dtype=np.int32)
+    index[ys, xs] = gidx
+    thin = [cv2.approxPolyDP(b, delta, True) for b in borders]
+    tcount = np.fromiter((len(t) for t in thin), np.int64, nb)
+    tpts = np.asarray(np.concatenate(thin).reshape(-1, 2), np.int32)
+    tbid = np.repeat(np.arange(nb, dtype=np.int64), tcount)
+    tx, ty = tpts[:, 0], tpts[:, 1]
+    if layers is not None:
+        ty = ty + (layers * band)[tbid]
+    local = index[ty, tx].astype(np.int64) - flat.offsets[tbid]
+    clash = index[ys, xs] != gidx
+    if clash.any():
+        # Pixels written more than once: mark them, and fix the borders whose thinned points sit there.
+        index[ys[clash], xs[clash]] = -1
+        hit = index[ty, tx] == -1
+        for t in np.nonzero(hit)[0].tolist():
+            k = int(tbid[t])
+            off, ln = int(flat.offsets[k]), int(flat.lengths[k])
+            chain = pts[off : off + ln]
+            occ = np.nonzero((chain[:, 0] == tpts[t, 0]) & (chain[:, 1] == tpts[t, 1]))[0]
+            if len(occ) == 1:
+                local[t] = occ[0]  # claimed by another border too (the two images' borders cross)
+            else:
+                _walk_chain(chain, tpts, tbid == k, local)  # visited twice: keep the visiting order
+    stride = int(flat.lengths.max()) + 1
+    combined = np.unique(np.concatenate([tbid * stride + local, np.arange(nb, dtype=np.int64) * stride]))
+    return combined // stride, combined % stride
+
+
+def _walk_chain(chain: I32Array, tpts: I32Array, sel: npt.NDArray[np.bool_], local: I64Array) -> None:
+    """Set ``local[sel]`` to the positions of the thinned points ``tpts[sel]`` along ``chain``, in order."""
+    span = int(chain.max()) + 2
+    keys = (chain[:, 1].astype(np.int64) * span + chain[:, 0]).tolist()
+    rows = np.nonzero(sel)[0]
+    found, j, ln = [], 0, len(keys)
+    for key in (tpts[rows, 1].astype(np.int64) * span + tpts[rows, 0]).tolist():
+        while keys[j] != key:
+            j = (j + 1) % ln
+        found.append(j)
+    local[rows] = found
 
 
 def polygonize_borders(
-    borders: Sequence[I32Array], eps: float = 4.0, *, delta: float = 0.7, max_run: int = 10
+    borders: Sequence[I32Array],
+    eps: float = 4.0,
+    *,
+    delta: float = 0.7,
+    max_run: int = 10,
+    layers: Sequence[int] | None = None,
 ) -> list[PolygonalBorder]:
-    """Wide-hull polygons of width ``eps`` (px) for every border of a frame, vectorised over all of them."""
+    """Wide-hull polygons of width ``eps`` (px) for every border of a frame, vectorised over all of them.
+
+    ``layers`` (one small int per border) says which image each border comes from when borders of
+    several images are batched; it only speeds up finding the thinned points on the borders.
+    """
+    return polygonize_borders_flat(borders, eps, delta=delta, max_run=max_run, layers=layers)[0]
+
+
+def polygonize_borders_flat(
+    borders: Sequence[I32Array],
+    eps: float = 4.0,
+    *,
+    delta: float = 0.7,
+    max_run: int = 10,
+    layers: Sequence[int] | None = None,
+) -> tuple[list[PolygonalBorder], F64Array, I64Array]:
+    """:func:`polygonize_borders`, plus all refined vertices concatenated (V, 2) and the count per polygon."""
     _check_eps(eps)
     if not 0 < delta < eps:
         raise VisionError(f"thinning tolerance delta must be in (0, eps), got {delta}")
     if not borders:
-        return []
+        return [], np.zeros((0, 2)), np.zeros(0, np.int64)
     borders = [np.asarray(b, np.int32).reshape(-1, 2) for b in borders]
-    thin_idx = _thin_indices(borders, delta)
-    lengths = np.array([len(t) for t in thin_idx], np.int64)
-    offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
-    points = np.concatenate([b[t] for b, t in zip(borders, thin_idx, strict=True)]).astype(np.float64)
+    flat = _Flat.of(borders)
+    nb = len(borders)
+    layer_ids = None
+    if layers is not None:
+        layer_ids = np.asarray(layers, np.int64).reshape(-1)
+        if len(layer_ids) != len(borders) or layer_ids.min() < 0:
+            raise VisionError("layers must give one non-negative int per border")
+    tb, tl = _thin_indices(borders, flat, delta, layer_ids)
+    lengths = np.bincount(tb, minlength=nb).astype(np.int64)
+    offsets = np.zeros(nb, np.int64)
+    np.cumsum(lengths[:-1], out=offsets[1:])
+    points = flat.points[flat.offsets[tb] + tl].astype(np.float64)
     # Runs rarely span more than a few thinned points: test short runs for all points, and the full
     # length only for the points whose short test saturated (the same answer, far smaller arrays).
     short = min(max_run, 6)
@@ -195,20 +287,25 @@ def polygonize_borders(
         if len(sat):
             reach_arr[sat] = _runs(points, offsets, lengths, eps - delta, max_run, sat)
     reach = reach_arr.tolist()
-    chosen_idx = []
-    for t, off, n in zip(thin_idx, offsets.tolist(), lengths.tolist(), strict=True):
-        chosen = [0]
+    chosen: list[int] = []
+    counts: list[int] = []
+    for off, n in zip(offsets.tolist(), lengths.tolist(), strict=True):
         s = 0
-        while True:
+        while s < n:
+            chosen.append(off + s)
             s += reach[off + s]
-            if s >= n:
-                break
-            chosen.append(s)
-        chosen_idx.append(t[chosen])
-    refined = refine_vertices_many(borders, chosen_idx, eps)
-    return [
-        PolygonalBorder(b, i, b[i].astype(np.float64), r) for b, i, r in zip(borders, chosen_idx, refined, strict=True)
-    ]
+        counts.append(len(chosen))
+    vidx = tl[chosen]
+    owner = tb[chosen]
+    nv = np.diff(counts, prepend=0)
+    refined = _refine_flat(flat, vidx, owner, nv, eps)
+    vertices = flat.points[flat.offsets[owner] + vidx].astype(np.float64)
+    out = []
+    s = 0
+    for b, e in zip(borders, counts, strict=True):
+        out.append(PolygonalBorder(b, vidx[s:e], vertices[s:e], refined[s:e]))
+        s = e
+    return out, refined, nv
 
 
 def polygonize(border: I32Array, eps: float = 4.0) -> PolygonalBorder:
@@ -228,34 +325,56 @@ def refine_vertices_many(borders: Sequence[I32Array], indices: Sequence[I64Array
     edge is too short to fit, the two lines are nearly parallel (< 15 deg), or the intersection lands
     more than ``2 eps`` away.
     """
-    nb = np.array([len(b) for b in borders], np.int64)
-    nv = np.array([len(i) for i in indices], np.int64)
-    # Each border twice in a row, so an edge that wraps past the start is one contiguous run.
-    doubled = np.concatenate([x for b in borders for x in (b, b)]).astype(np.float64)
-    doff = np.concatenate([[0], np.cumsum(2 * nb)[:-1]])
-    # Prefix sums of x, y, x², xy, y² in one pass: any run's line fit is then a difference of two rows.
-    c = np.empty((len(doubled) + 1, 5))
-    c[0] = 0.0
-    c[1:, :2] = doubled
-    np.multiply(doubled[:, :1], doubled, out=c[1:, 2:4])
-    np.multiply(doubled[:, 1], doubled[:, 1], out=c[1:, 4])
-    np.cumsum(c, axis=0, out=c)
-    owner = np.repeat(np.arange(len(borders)), nv)
-    voff = np.concatenate([[0], np.cumsum(nv)[:-1]])
+    borders = [np.asarray(b, np.int32).reshape(-1, 2) for b in borders]
+    nv = np.fromiter((len(i) for i in indices), np.int64, len(indices))
     idx = np.concatenate(indices).astype(np.int64)
-    local = np.arange(len(idx)) - voff[owner]
-    nxt = voff[owner] + (local + 1) % nv[owner]
-    prv = voff[owner] + (local - 1) % nv[owner]
-    n = nb[owner]
+    owner = np.repeat(np.arange(len(borders)), nv)
+    refined = _refine_flat(_Flat.of(borders), idx, owner, nv, eps)
+    return np.split(refined, np.cumsum(nv)[:-1])
+
+
+def _refine_flat(flat: _Flat, idx: I64Array, owner: I64Array, nv: I64Array, eps: float) -> F64Array:
+    """:func:`refine_vertices_many` on flat arrays: vertex ``idx`` (into its border) of border ``owner``,
+    ``nv`` vertices per border, grouped by border in order. Returns refined vertices (V, 2)."""
+    pts = flat.points.astype(np.float64)
+    # Per-pixel x, y, x², xy, y² (a zero row last, so a run may end at the very end): each edge's line
+    # fit needs their sums over a run of border pixels, all taken by one np.add.reduceat.
+    f = np.empty((len(pts) + 1, 5))
+    f[-1] = 0.0
+    f[:-1, :2] = pts
+    np.multiply(pts[:, :1], pts, out=f[:-1, 2:4])
+    np.multiply(pts[:, 1], pts[:, 1], out=f[:-1, 4])
+    voff = np.zeros(len(nv), np.int64)
+    np.cumsum(nv[:-1], out=voff[1:])
+    vo = voff[owner]
+    nvo = nv[owner]
+    local = np.arange(len(idx)) - vo
+    nxt = vo + (local + 1) % nvo
+    prv = vo + (local - 1) % nvo
+    n = flat.lengths[owner]
+    boff = flat.offsets[owner]
     start = idx
     end = idx[nxt]
     end = np.where(end <= start, end + n, end)
-    span = end - start
-    trim = np.maximum(1, span // 5)
-    a, b = doff[owner] + start + trim, doff[owner] + end - trim + 1
-    cnt = (b - a).astype(np.float64)
-    fit_ok = (cnt >= 4) & (nv[owner] >= 3)
-    s = (c[np.maximum(b, a)] - c[a]) / np.where(fit_ok, cnt, 1.0)[:, None]
+    trim = np.maximum(1, (end - start) // 5)
+    a, b = start + trim, end - trim + 1
+    cnt = b - a
+    fit_ok = (cnt >= 4) & (nvo >= 3)
+    b = np.maximum(a, b)
+    # Runs are local [a, b) with b <= 2n: shift those lying past the end back, split the ones that wrap
+    # into [a, n) + [0, b - n). reduceat sums [i0, i1), [i1, i2), ...: the odd results are discarded.
+    past = a >= n
+    a = np.where(past, a - n, a)
+    b = np.where(past, b - n, b)
+    wrap = b > n
+    cuts = np.empty((len(a), 4), np.int64)
+    cuts[:, 0] = boff + a
+    cuts[:, 1] = boff + np.minimum(b, n)
+    cuts[:, 2] = boff
+    cuts[:, 3] = boff + np.where(wrap, b - n, 0)
+    sums = np.add.reduceat(f, cuts.reshape(-1), axis=0).reshape(-1, 4, 5)
+    s = sums[:, 0] + np.where(wrap[:, None], sums[:, 2], 0.0)
+    s /= np.where(fit_ok, cnt, 1)[:, None]
     mx, my = s[:, 0], s[:, 1]
     angle = 0.5 * np.arctan2(2 * (s[:, 3] - mx * my), (s[:, 2] - mx * mx) - (s[:, 4] - my * my))
     dx, dy = np.cos(angle), np.sin(angle)
@@ -265,13 +384,13 @@ def refine_vertices_many(borders: Sequence[I32Array], indices: Sequence[I64Array
     det_safe = np.where(np.abs(det) > 1e-9, det, 1.0)
     t = ((my - pmy) * dx - (mx - pmx) * dy) / det_safe
     ix, iy = pmx + t * pdx, pmy + t * pdy
-    gidx = np.concatenate([np.asarray(b, np.float64)[i] for b, i in zip(borders, indices, strict=True)])
+    gidx = pts[boff + idx]
     good = fit_ok & fit_ok[prv] & (np.abs(det) > np.sin(np.deg2rad(15.0)))
-    good &= np.hypot(ix - gidx[:, 0], iy - gidx[:, 1]) <= 2 * eps
-    refined = gidx.copy()
+    good &= (ix - gidx[:, 0]) ** 2 + (iy - gidx[:, 1]) ** 2 <= 4 * eps * eps
+    refined: F64Array = gidx
     refined[good, 0] = ix[good]
     refined[good, 1] = iy[good]
-    return np.split(refined, np.cumsum(nv)[:-1])
+    return refined
 
 
 def max_border_distance(poly: PolygonalBorder) -> float:

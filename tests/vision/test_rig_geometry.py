@@ -2,15 +2,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.optimize import linear_sum_assignment
 
 from sarmesh.errors import VisionError
+from sarmesh.vision.binarization import GlobalThreshold
 from sarmesh.vision.calibration import StereoCalibration, stereo_from_parameters
 from sarmesh.vision.camera import PinholeCamera
-from sarmesh.vision.object_matching import epipolar_distances, epipolar_distances_paired, pair_depths
+from sarmesh.vision.object_matching import epipolar_distances, epipolar_distances_paired, match_objects, pair_depths
 from sarmesh.vision.rig_geometry import RigGeometry
-from sarmesh.vision.scene import intrinsics, rotation_xyz
+from sarmesh.vision.scene import intrinsics, random_scene, render, rotation_xyz
+from sarmesh.vision.stereo_pipeline import StereoPipeline
 from sarmesh.vision.triangulation import covariance, triangulate
-from sarmesh.vision.turning_function import shift_candidates_many, turning_function
+from sarmesh.vision.turning_function import shift_candidates_many, turning_distances, turning_function
 from sarmesh.vision.vertex_pairing import pair_vertices, pair_vertices_many
 
 
@@ -70,3 +73,24 @@ def test_batched_vertex_pairing_equals_one_at_a_time() -> None:
     for k in range(len(pas)):
         one = pair_vertices(pas[k], pbs[k], float(shifts[first[k]]), float(offsets[first[k]]))
         assert np.array_equal(many[k], one)
+
+
+def test_geometry_gated_matching_equals_scoring_every_combination() -> None:
+    calib = stereo_from_parameters(554.0, 0.230, 640, 480)
+    rig = RigGeometry(calib)
+    pipe = StereoPipeline(calib, GlobalThreshold(128, invert=True))
+    for seed in range(4):
+        objs = random_scene(8, seed=40 + seed)
+        a = pipe.describe(render(calib.left, objs).image, side=0)
+        b = pipe.describe(render(calib.right, objs).image, side=1)
+        got = match_objects(calib, a.patterns, b.patterns, a.centroids, b.centroids, rig=rig)
+        tm = turning_distances(a.patterns, b.patterns)
+        epi = rig.epipolar_all(a.centroids, b.centroids)
+        depth = rig.depths_all(a.centroids, b.centroids)
+        feasible = (epi <= 4.0) & (depth >= 0.2) & (depth <= 50.0) & (tm.distance <= 0.6)
+        rows, cols = linear_sum_assignment(np.where(feasible, tm.distance + 0.05 * (epi / 4.0) ** 2, 1e6))
+        want = [(int(i), int(j)) for i, j in zip(rows, cols, strict=True) if feasible[i, j]]
+        assert [(m.left, m.right) for m in got] == want
+        for m in got:
+            assert m.distance == pytest.approx(tm.distance[m.left, m.right], abs=1e-9)
+            assert m.shift == pytest.approx(tm.shift[m.left, m.right], abs=1e-9)

@@ -65,3 +65,22 @@ def test_bad_parameters() -> None:
     assert polygonize_borders([], 4.0) == []
     tiny = polygonize_borders([np.array([[3, 3]], np.int32)], 4.0)
     assert tiny[0].n_vertices == 1
+
+
+def test_batched_images_with_crossing_borders_give_the_same_polygons() -> None:
+    # Two "images" whose borders cross, plus a one-pixel-wide spur (pixels visited twice).
+    a = np.zeros((120, 120), np.uint8)
+    cv2.rectangle(a, (20, 20), (80, 70), 255, -1)
+    cv2.line(a, (80, 45), (110, 45), 255, 1)
+    b = np.zeros((120, 120), np.uint8)
+    cv2.circle(b, (75, 65), 30, 255, -1)
+    ba, bb = find_borders(a), find_borders(b)
+    alone = polygonize_borders(ba, 4.0) + polygonize_borders(bb, 4.0)
+    for layers in (None, [0] * len(ba) + [1] * len(bb)):
+        both = polygonize_borders(ba + bb, 4.0, layers=layers)
+        for p, q in zip(alone, both, strict=True):
+            assert np.array_equal(p.vertex_index, q.vertex_index)
+            assert np.allclose(p.refined, q.refined)
+            assert max_border_distance(q) <= 4.0 + 1e-9
+    with pytest.raises(VisionError):
+        polygonize_borders(ba + bb, 4.0, layers=[0])
