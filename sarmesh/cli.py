@@ -58,11 +58,12 @@ def tool_session(args: argparse.Namespace) -> Any:
     from sarmesh.middleware import config as cfgmod
     from sarmesh.middleware.session import open_session
 
-    overrides = list(args.set)
+    overrides: list[str] = []
     if args.connect:
         overrides += ["zenoh.mode=client", "zenoh.multicast=false", f"zenoh.connect={json.dumps(args.connect)}"]
     if args.mission:
         overrides.append(f"mission.id={json.dumps(args.mission)}")
+    overrides += args.set  # explicit --set wins over what --connect implies
 
     class ToolConfig(cfgmod.Section):
         mission: cfgmod.MissionSection = cfgmod.MissionSection()

@@ -42,9 +42,11 @@ class Child:
         *,
         module: str = "sarmesh",
         cwd: str | Path | None = None,
+        prefix: Sequence[str] = (),
     ) -> None:
         self.name = name
-        self.argv = [sys.executable, "-m", module, *argv]
+        # ``prefix`` wraps the command, e.g. ``ip netns exec <ns>`` (which execs, keeping the pid).
+        self.argv = [*prefix, sys.executable, "-m", module, *argv]
         self.lines: list[str] = []
         self._cond = threading.Condition()
         full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
@@ -142,9 +144,11 @@ class ProcessGroup:
         path.write_text(text)
         return path
 
-    def start(self, name: str, argv: Sequence[str], env: dict[str, str] | None = None) -> Child:
-        """Start ``python -m sarmesh <argv>``."""
-        child = Child(name, argv, env)
+    def start(
+        self, name: str, argv: Sequence[str], env: dict[str, str] | None = None, prefix: Sequence[str] = ()
+    ) -> Child:
+        """Start ``python -m sarmesh <argv>`` (wrapped by ``prefix`` if given)."""
+        child = Child(name, argv, env, prefix=prefix)
         self.children.append(child)
         return child
 
