@@ -13,7 +13,10 @@ DetectionKind = Literal["victim", "obstacle"]
 
 
 class Detection3D(Message):
-    """Published on ``detections/<robot_id>/<kind>``; ``detection_id`` is unique per robot (the NCC keys detections by robot and id) and stable on resend."""
+    """Published on ``detections/<robot_id>/<kind>``.
+
+    ``detection_id`` is unique per robot (the NCC keys detections by robot and id) and stable on resend.
+    """
 
     detection_id: Id
     robot_id: Id

@@ -116,24 +116,25 @@ TaskParams = Annotated[
     Field(discriminator="kind"),
 ]
 
-#: The capability a task kind needs; the NCC and the TaskServer both check it before dispatch.
-REQUIRED_CAPABILITY: dict[str, str] = {
-    "locomotion.goto": "locomotion.goto",
-    "locomotion.velocity": "locomotion.velocity",
-    "flight.takeoff": "flight",
-    "flight.land": "flight",
-    "flight.return_home": "locomotion.goto",
-    "survey.area": "survey.area",
-    "camera.capture": "camera.mono",
-    "payload.drop": "payload.drop",
-    "sensor.sample": "sensor.gas",
+#: The capabilities a task kind can run on (any one suffices); dispatchers check a robot's descriptor.
+REQUIRED_CAPABILITY: dict[str, tuple[str, ...]] = {
+    "locomotion.goto": ("locomotion.goto",),
+    "locomotion.velocity": ("locomotion.velocity",),
+    "flight.takeoff": ("flight",),
+    "flight.land": ("flight",),
+    # An aircraft returns home by flight; a ground robot drives home with its goto.
+    "flight.return_home": ("flight", "locomotion.goto"),
+    "survey.area": ("survey.area",),
+    "camera.capture": ("camera.mono",),
+    "payload.drop": ("payload.drop",),
+    "sensor.sample": ("sensor.gas",),
 }
 
 
-def required_capability(params: TaskParams) -> str:
-    """The capability that ``params`` needs (a capture needs the named camera)."""
+def required_capability(params: TaskParams) -> tuple[str, ...]:
+    """The capabilities ``params`` can run on, any one of them (a capture needs the named camera)."""
     if isinstance(params, CaptureParams):
-        return params.camera
+        return (params.camera,)
     return REQUIRED_CAPABILITY[params.kind]
 
 

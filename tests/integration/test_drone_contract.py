@@ -191,7 +191,8 @@ def test_descriptor_and_telemetry_in_the_mission_frame(flight: Rig) -> None:
 
 def airborne(rig: Rig, alt_m: float = 10.0) -> None:
     """Precondition for tests that fly: in the air (a take-off if an earlier test left it landed)."""
-    t = rig.wait_telemetry(lambda t: True)
+    # The autopilot may still be acquiring a 3D fix (sim start, or after a reboot in an earlier test).
+    t = rig.wait_telemetry(lambda t: not any("GPS" in f for f in t.faults))
     if t.pose.z_m < 1.0:
         with rig.client.submit(ROBOT, TakeoffParams(altitude_m=alt_m), timeout_s=30) as h:
             assert h.wait(35).state == TaskState.SUCCEEDED

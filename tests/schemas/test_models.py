@@ -17,7 +17,7 @@ from sarmesh.schemas import (
     required_capability,
 )
 from sarmesh.schemas.samples import samples
-from sarmesh.schemas.tasks import CaptureParams, GotoParams, TakeoffParams
+from sarmesh.schemas.tasks import CaptureParams, GotoParams, ReturnHomeParams, TakeoffParams
 
 GRID = GridSpec(origin_x_m=0, origin_y_m=0, cell_size_m=2.0, width=3, height=2)
 
@@ -83,10 +83,11 @@ def test_descriptor_refuses_duplicate_capabilities_and_answers_lookups() -> None
 @pytest.mark.parametrize(
     ("params", "capability"),
     [
-        (GotoParams(x_m=1, y_m=2), "locomotion.goto"),
-        (TakeoffParams(altitude_m=10), "flight"),
-        (CaptureParams(camera="camera.thermal"), "camera.thermal"),
+        (GotoParams(x_m=1, y_m=2), ("locomotion.goto",)),
+        (TakeoffParams(altitude_m=10), ("flight",)),
+        (ReturnHomeParams(), ("flight", "locomotion.goto")),
+        (CaptureParams(camera="camera.thermal"), ("camera.thermal",)),
     ],
 )
-def test_required_capability(params: object, capability: str) -> None:
+def test_required_capability(params: object, capability: tuple[str, ...]) -> None:
     assert required_capability(params) == capability  # type: ignore[arg-type]

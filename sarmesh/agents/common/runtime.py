@@ -183,6 +183,11 @@ class AgentRuntime:
                 self._safety.deadman.clear()
         if msg.engage:
             self._halt()
+            for cap in self._estop_caps:
+                try:
+                    cap.engage()
+                except Exception:
+                    log.exception("e-stop hook failed on %s", self.robot_id)
             if not was:
                 log.warning("e-stop engaged by %s: %s", msg.issuer, msg.reason)
             self.tasks.cancel_all(f"e-stop by {msg.issuer}")
@@ -195,10 +200,10 @@ class AgentRuntime:
                     log.exception("e-stop release hook failed on %s", self.robot_id)
 
     def _halt(self) -> None:
+        # A halt (deadman expiry, shutdown) only stops motion; the e-stop hooks run for an e-stop alone,
+        # so a robot is never left latched below the runtime by an expired teleop command.
         try:
             self.agent.halt()
-            for cap in self._estop_caps:
-                cap.engage()
         except Exception:
             log.exception("halt failed on %s", self.robot_id)
 

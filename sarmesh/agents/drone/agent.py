@@ -1006,7 +1006,11 @@ class DroneAgent(RobotAgent):
 
     # --- safety (non-blocking) --------------------------------------------------------------------
     def halt(self) -> None:
-        """Stop moving: a zero velocity target (ArduCopter then holds position). Non-blocking."""
+        """The runtime's halt (teleop deadman, shutdown): stop and hold, as :meth:`brake_hold`."""
+        self.brake_hold()
+
+    def _zero_velocity(self) -> None:
+        """A zero velocity target (ArduCopter then holds position). Non-blocking."""
         link = self._link
         if link is None:
             return
@@ -1020,7 +1024,7 @@ class DroneAgent(RobotAgent):
     def brake_hold(self) -> None:
         """The runtime's halt path (teleop deadman, e-stop, shutdown): zero velocity now, then BRAKE while
         the agent is the one flying it (GUIDED). An autopilot RTL or LAND is left alone. Non-blocking."""
-        self.halt()
+        self._zero_velocity()
         link = self._link
         if link is None:
             return
