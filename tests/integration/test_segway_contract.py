@@ -172,6 +172,10 @@ def test_deadman_stops_after_teleop_stops(rig: Rig) -> None:
     stopped = rig.wait_telemetry(lambda t: still(t) and t.mode == Mode.IDLE)
     assert stopped.pose.x_m > moving.pose.x_m
     teleop.close()
+    # A deadman stop is a halt, not an e-stop: the robot takes new work at once.
+    goal = GotoParams(x_m=stopped.pose.x_m - 0.5, y_m=stopped.pose.y_m, tolerance_m=0.1)
+    with rig.client.submit(ROBOT, goal, timeout_s=30) as h:
+        assert h.wait(35).state == TaskState.SUCCEEDED
 
 
 def test_estop_stops_cancels_and_recovers(rig: Rig) -> None:
