@@ -139,17 +139,47 @@ def dropout() -> None:
         orphan = max(keep["r0"], keep["r2"]) + len(lost_rest)
         # Baseline 2: full re-plan that ignores what is covered.
         full = plan_coverage(mission, survivors)
+        wl = walk_lower_bound(mission, re.owner >= 0, len(survivors), sum(r.rate(1.0) for r in survivors))
         rows.append(
-            (re.makespan_s / re.lower_bound_s, dt, orphan / re.lower_bound_s, full.makespan_s / re.lower_bound_s)
+            (
+                re.makespan_s / re.lower_bound_s,
+                dt,
+                orphan / re.lower_bound_s,
+                full.makespan_s / re.lower_bound_s,
+                re.makespan_s / wl,
+            )
         )
     print(
         f"  ours: mean {statistics.mean(r[0] for r in rows):.4f}, worst {max(r[0] for r in rows):.4f} x new bound "
-        f"(target <= 1.05); re-plan median {statistics.median(r[1] for r in rows) * 1000:.0f} ms (budget 300 ms, "
+        f"(target <= 1.05; vs walk_lb worst {max(r[4] for r in rows):.4f}); "
+        f"re-plan median {statistics.median(r[1] for r in rows) * 1000:.0f} ms (budget 300 ms, "
         f"ratio {statistics.median(r[1] for r in rows) / 0.3:.2f})"
     )
     print(
         f"  baselines (same run): orphan area to one survivor {statistics.mean(r[2] for r in rows):.3f} x, "
         f"full re-plan ignoring coverage {statistics.mean(r[3] for r in rows):.3f} x new bound"
+    )
+
+
+def maze_shares() -> None:
+    """3 robots on 31×31 perfect mazes: worst share error vs the best any connected split can do."""
+    from tests.ncc.maps import maze
+    from tests.ncc.test_coverage_planner import best_three_way_tree_split
+
+    rows = []
+    for seed in range(10):
+        occ = maze(31, seed)
+        mission = mission_from_grid("m", occ, 1.0)
+        robots = [PlannerRobot(f"r{i}", "ground", s, 1.0, 1.0) for i, s in enumerate([(1, 1), (29, 29), (1, 29)])]
+        plan = plan_coverage(mission, robots)
+        err = max(abs(len(r.cells) - r.target_cells) / r.target_cells for r in plan.robots)
+        rows.append((err, best_three_way_tree_split(occ == 0)))
+    within = sum(1 for e, b in rows if e <= 0.02)
+    possible = sum(1 for _, b in rows if b <= 0.02)
+    print(
+        f"maze shares (10 perfect mazes 31x31, 3 robots): worst share error within 2 % on {within}/10 "
+        f"(a connected split within 2 % exists on {possible}/10); worst excess over the best connected split "
+        f"{max(e - b for e, b in rows) * 100:.2f} percentage points"
     )
 
 
@@ -162,6 +192,7 @@ def main() -> None:
     equal_share_baseline()
     timing()
     dropout()
+    maze_shares()
 
 
 if __name__ == "__main__":

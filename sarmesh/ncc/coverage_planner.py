@@ -3,8 +3,12 @@
 Pipeline: platform masks → each robot's reachable piece of the map → cell classes by who can reach them →
 min-makespan shares (:mod:`coverage_shares`, ∝ speed × sweep width, capped by endurance) → additively
 weighted geodesic Voronoi tuned to the shares (:mod:`region_split`) → exact sizes by boundary moves
-(:mod:`region_balance`) → a coverage walk per region (:mod:`cover_walk`) → one round of share correction
-so that walk lengths (not just region sizes) balance.
+(:mod:`region_balance`; where the free space is tree-shaped and that gets stuck, whole spanning-tree
+branches instead, :mod:`tree_partition`) → a coverage walk per region (:mod:`path_cover_walk` /
+:mod:`cover_walk`, then 2-opt / Or-opt / Lin–Kernighan-style moves on its visiting order,
+:mod:`walk_tour_search`) → one round of share correction so that walk lengths (not just region sizes)
+balance → an iterated local search on whichever walk is slowest. Re-plans after a loss also try keeping
+each survivor's leftovers (:mod:`remaining_split`, :mod:`orphan_proximity_split`).
 
 Units: cells and seconds. A robot's rate is ``speed_mps × sweep_width_m / cell_size_m²`` cells per second,
 its time is ``len(path) / rate`` (every visited cell, revisits and transit included). Re-planning after a
@@ -25,19 +29,26 @@ from scipy import ndimage
 from sarmesh.errors import PlanningError
 from sarmesh.ncc.cover_walk import cover_walk
 from sarmesh.ncc.coverage_shares import round_targets, solve_shares
-from sarmesh.ncc.geodesic_distance import distances_from
+from sarmesh.ncc.geodesic_distance import distances_from, step_distances
 from sarmesh.ncc.grid_geometry import Cell, GridGeometry
 from sarmesh.ncc.mission import PLATFORMS, MissionDefinition, Platform
+from sarmesh.ncc.orphan_proximity_split import split_orphans_by_proximity
 from sarmesh.ncc.path_cover_walk import grid_neighbours, path_cover_walk
 from sarmesh.ncc.region_balance import balance_regions, is_simple
 from sarmesh.ncc.region_split import repair_connectivity, tune_voronoi
 from sarmesh.ncc.remaining_split import RemainingSplit, split_remaining
+from sarmesh.ncc.tree_partition import tree_partition
+from sarmesh.ncc.walk_tour_search import shorten_walk
 
 _FOUR = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], dtype=bool)
 _BLOCK_SLACK = 0.01  # fraction of a target a whole-block split may miss it by before cells are moved
 _RETRY_ERROR = 0.02  # worst share error after balancing that triggers a second split with farther seeds
 _RETRY_BLOCK_ERROR = 0.05  # same, for the whole-block split before cell-level moves
 _RETRY_SPACING = 8.0  # cells (blocks on the 2x2 grid)
+_TREE_MAX_SLACK = 0.3  # widest share window (fraction of a target) the spanning-tree split is tried with
+_TREE_SLACK_STEP = 0.004
+_NEAR_EXACT = 1.05  # path-cover walks within this factor of the region size skip the Warnsdorff alternative
+_LARGE_MAP_CELLS = 10_000  # cells to cover from which walks are searched only once (planner time)
 _SEED_SPACING = 3.0  # cells; closer seeds make the Voronoi offsets too coarse to balance
 
 
@@ -221,14 +232,32 @@ def _trim_to_caps(
 
 
 def _best_walk(
-    region: npt.NDArray[np.bool_], traversable: npt.NDArray[np.bool_], start: Cell, nbrs: list[tuple[int, ...]]
+    region: npt.NDArray[np.bool_],
+    traversable: npt.NDArray[np.bool_],
+    start: Cell,
+    nbrs: list[tuple[int, ...]],
+    deep: bool = True,
+    search: bool = True,
+    kicks: bool = False,
 ) -> list[Cell]:
-    """The shorter of the path-cover walk (exact on STC-friendly maps) and the Warnsdorff walk (better on noise)."""
+    """The shorter of the path-cover walk (exact on STC-friendly maps) and the Warnsdorff walk (better on noise),
+    then shortened by 2-opt / Or-opt on its visiting order (:mod:`walk_tour_search`; ``deep`` adds its depth-2
+    moves, ``kicks`` an iterated local search) if it has revisits; without ``search``, the shorter walk as it is."""
+    n = int(region.sum())
     a = path_cover_walk(region, traversable, start, nbrs)
-    if len(a) <= 1.02 * int(region.sum()) + 2:
+    if len(a) <= n + 1:
         return a
+    if not search:
+        if len(a) <= _NEAR_EXACT * n + 2:
+            return a
+        b = cover_walk(region, traversable, start, nbrs)
+        return a if len(a) <= len(b) else b
+    if len(a) <= _NEAR_EXACT * n + 2:
+        # Few revisits (broken blocks): Warnsdorff's walk is rarely better here and costs as much again, and
+        # the depth-2 moves rarely pay for their time.
+        return shorten_walk(a, region, traversable, nbrs, deep=False)
     b = cover_walk(region, traversable, start, nbrs)
-    return a if len(a) <= len(b) else b
+    return shorten_walk(a if len(a) <= len(b) else b, region, traversable, nbrs, deep=deep, kicks=kicks)
 
 
 def _block_aligned(cover: npt.NDArray[np.bool_], masks: Sequence[npt.NDArray[np.bool_]]) -> float:
@@ -280,6 +309,49 @@ def _split_blocks(
     return owner, split.offsets, cseeds
 
 
+def _tree_split(
+    cover: npt.NDArray[np.bool_],
+    robots: Sequence[PlannerRobot],
+    starts: Sequence[Cell],
+    trav: dict[Platform, npt.NDArray[np.bool_]],
+    targets: Sequence[float],
+) -> tuple[npt.NDArray[np.int32], list[Cell]] | None:
+    """A :mod:`tree_partition` split with every share within 2 % of its target, and a seed inside each part."""
+    _, n = ndimage.label(cover, structure=_FOUR)
+    if n != 1:
+        return None
+    ((mask,),) = (tuple(trav.values()),)
+    steps = step_distances(mask, list(starts))
+
+    def attempt(frac: float) -> npt.NDArray[np.int32] | None:
+        windows = []
+        for t in targets:
+            slack = max(frac * t, 1.0)
+            windows.append((math.ceil(t - slack - 1e-9), math.floor(t + slack + 1e-9)))
+        return tree_partition(cover, starts, windows, steps)
+
+    # 2 % first; on some trees no connected split gets that close (every split is a set of cut edges), so
+    # then bisect on the window for the tightest one the branch search can meet.
+    owner = attempt(_RETRY_ERROR)
+    if owner is None:
+        lo, hi = _RETRY_ERROR, _TREE_MAX_SLACK
+        owner = attempt(hi)
+        if owner is None:
+            return None
+        while hi - lo > _TREE_SLACK_STEP:
+            mid = 0.5 * (lo + hi)
+            found = attempt(mid)
+            if found is None:
+                lo = mid
+            else:
+                hi, owner = mid, found
+    seeds = []
+    for i in range(len(robots)):
+        d = np.where(owner == i, steps[i], np.inf)
+        seeds.append(tuple(int(v) for v in np.unravel_index(int(np.argmin(d)), d.shape)))
+    return owner, seeds  # type: ignore[return-value]
+
+
 def _keep_previous(
     previous: CoveragePlan | None,
     robots: Sequence[PlannerRobot],
@@ -291,7 +363,8 @@ def _keep_previous(
     nbrs: dict[Platform, list[tuple[int, ...]]],
     trimming: bool,
 ) -> RemainingSplit | None:
-    """The keep-your-own-cells candidate, or None where it does not apply (joins, mixed platforms, caps)."""
+    """The better keep-your-own-cells candidate (orphans cut by remaining time along one walk, or handed out by
+    proximity to each survivor's leftovers), or None where it does not apply (joins, mixed platforms, caps)."""
     if previous is None or trimming or len(trav) != 1 or previous.owner.shape != cover.shape:
         return None
     index = {rp.robot_id: i for i, rp in enumerate(previous.robots)}
@@ -299,9 +372,20 @@ def _keep_previous(
         return None  # a newcomer has no cells of its own: only a full re-split gives it a share
     ((platform, mask),) = trav.items()
     own = [cover & elig[i] & (previous.owner == index[r.robot_id]) for i, r in enumerate(robots)]
-    return split_remaining(
-        cover, own, starts, rates, mask, lambda region, start: _best_walk(region, mask, start, nbrs[platform])
-    )
+
+    def quick(region: npt.NDArray[np.bool_], start: Cell) -> list[Cell]:
+        return _best_walk(region, mask, start, nbrs[platform], deep=False)
+
+    def polish(path: list[Cell], region: npt.NDArray[np.bool_]) -> list[Cell]:
+        return shorten_walk(path, region, mask, nbrs[platform])
+
+    # Quick walks while cutting (many candidates); each survivor's final walk gets the full search once.
+    by_time = split_remaining(cover, own, starts, rates, mask, quick, polish)
+    by_place = split_orphans_by_proximity(cover, own, starts, rates, mask, quick, polish)
+    options = [s for s in (by_time, by_place) if s is not None]
+    if not options:
+        return None
+    return min(options, key=lambda s: max(len(p) / rt for p, rt in zip(s.paths, rates, strict=True)))
 
 
 def plan_coverage(
@@ -436,24 +520,45 @@ def plan_coverage(
         err2 = _worst_share_error(retry[0], cover, split_targets)
         if err2 < err or (err2 <= _RETRY_ERROR and retry[4] < coarse_err):
             owner, seeds, keys, split_notes, _ = retry
+            err = err2
             split_notes.append(f"seeds re-spread {_RETRY_SPACING:.0f} cells apart")
+    tree_split = False
+    if err > _RETRY_ERROR and not trimming and len(trav) == 1:
+        # Still off target: typical of tree-shaped free space (mazes), where every boundary cell is a cut
+        # vertex. Cut whole branches of a spanning tree instead.
+        tree = _tree_split(cover, robots, starts, trav, shares.targets)
+        if tree is not None and _worst_share_error(tree[0], cover, split_targets) < err:
+            owner, seeds = tree
+            tree_split = True
+            split_notes.append("split by cutting spanning-tree branches")
     notes.extend(split_notes)
     if trimming:
         owner = _trim_to_caps(owner, cover, keys, targets, seeds)
 
     nbrs = {p: grid_neighbours(m) for p, m in trav.items()}
 
-    def walks(own: npt.NDArray[np.int32]) -> list[list[Cell]]:
+    done_walks: dict[tuple[int, bool, bytes], list[Cell]] = {}
+
+    def walks(own: npt.NDArray[np.int32], search: bool = True) -> list[list[Cell]]:
         out = []
         for i, r in enumerate(robots):
             region = (own == i) & cover
-            out.append(
-                _best_walk(region, trav[r.platform], starts[i], nbrs[r.platform]) if region.any() else [starts[i]]
-            )
+            key = (i, search, np.packbits(region).tobytes())
+            if key not in done_walks:
+                # Unchanged regions (e.g. in the share-correction round) keep their walk.
+                done_walks[key] = (
+                    _best_walk(region, trav[r.platform], starts[i], nbrs[r.platform], search=search)
+                    if region.any()
+                    else [starts[i]]
+                )
+            out.append(done_walks[key])
         return out
 
-    paths = walks(owner)
-    if balance_paths and k > 1 and not trimming:
+    # Large maps: the correction round compares walks before the local search (most of the time there),
+    # which then runs only on the walks that set the makespan.
+    quick = n_cover >= _LARGE_MAP_CELLS
+    paths = walks(owner, search=not quick)
+    if balance_paths and k > 1 and not trimming and not tree_split:
         # Revisits and transit differ per region: shift targets so walk times, not sizes, balance.
         extra = np.array([len(p) - int(((owner == i) & cover).sum()) for i, p in enumerate(paths)], dtype=float)
         rate = np.asarray(rates)
@@ -463,11 +568,26 @@ def plan_coverage(
         new_targets = round_targets((corrected * (base.sum() / corrected.sum())).tolist())
         if new_targets != list(split_targets):
             owner2 = balance_regions(owner, cover, keys, new_targets, seeds)
-            paths2 = walks(owner2)
+            paths2 = walks(owner2, search=not quick)
             old = max(len(p) / rt for p, rt in zip(paths, rates, strict=True))
             new = max(len(p) / rt for p, rt in zip(paths2, rates, strict=True))
             if new < old:
                 owner, paths = owner2, paths2
+    # Only the slowest walk sets the makespan: search it harder (large maps: at all), then whichever is
+    # slowest next, until the slowest one has been searched.
+    searched: set[int] = set()
+    while True:
+        slowest = max(range(k), key=lambda i: len(paths[i]) / rates[i])
+        if slowest in searched:
+            break
+        searched.add(slowest)
+        r = robots[slowest]
+        region = (owner == slowest) & cover
+        if region.any():
+            polished = _best_walk(
+                region, trav[r.platform], starts[slowest], nbrs[r.platform], deep=not quick, kicks=not quick
+            )
+            paths[slowest] = min(paths[slowest], polished, key=len)
     kept = _keep_previous(previous, robots, cover, elig, starts, rates, trav, nbrs, trimming)
     if kept is not None:
         old_t = max(len(p) / rt for p, rt in zip(paths, rates, strict=True))

@@ -6,7 +6,10 @@ cells nobody held) are covered by one walk ``Q``; ``Q`` is cut into contiguous s
 in some order, and each survivor appends a shortest transit from its own walk's end to the nearer end of
 its segment. Cut points come from a bisection on the finishing time T: in order, each survivor takes the
 longest segment it can finish by T (own walk + transit + segment, in cells ÷ rate) — so shares equalise
-*remaining* time, transit included, rather than region sizes. Small fleets try every order.
+*remaining* time, transit included, rather than region sizes. Small fleets try every order. The walk
+finally chosen per survivor (own walk + segment, segment first, or one walk of both) differs from the
+priced one, so the cut is repeated with that difference for a few rounds; the caller's ``polish`` then
+shortens each final walk once.
 
 Units: cells and seconds, as in :mod:`sarmesh.ncc.coverage_planner`.
 """
@@ -24,7 +27,9 @@ from sarmesh.ncc.geodesic_distance import step_distances
 from sarmesh.ncc.grid_geometry import Cell
 
 Walker = Callable[[npt.NDArray[np.bool_], Cell], list[Cell]]
+Polisher = Callable[[list[Cell], npt.NDArray[np.bool_]], list[Cell]]
 _MAX_ORDERS = 24  # all orders up to 4 survivors; beyond that a nearest-first order only
+_ROUNDS = 3  # cuts re-priced with the walks actually chosen
 
 
 @dataclass(frozen=True)
@@ -59,11 +64,12 @@ def split_remaining(
     rates: Sequence[float],
     traversable: npt.NDArray[np.bool_],
     walk: Walker,
+    polish: Polisher | None = None,
 ) -> RemainingSplit | None:
     """Split ``cover`` among survivors that keep ``own[i]`` (⊆ cover); None if some cover cell is unreachable.
 
     All survivors share one ``traversable`` mask (one platform). ``walk(region, start)`` is the per-region
-    coverage walk to use.
+    coverage walk to use; ``polish(path, region)``, if given, may shorten a walk that covers ``region``.
     """
     k = len(starts)
     mine = np.zeros(cover.shape, dtype=bool)
@@ -94,18 +100,18 @@ def split_remaining(
         return None
     n = len(q)
 
-    def cut(order: Sequence[int], t: float) -> list[tuple[int, int, int]] | None:
+    def cut(order: Sequence[int], t: float, corr: npt.NDArray[np.float64]) -> list[tuple[int, int, int]] | None:
         """(survivor, first, last+1) segments in order finishing by t, or None if Q is not used up."""
         pos, segs = 0, []
         for i in order:
             if pos >= n:
                 break
-            if lens[i] / rate[i] > t + 1e-9:
+            if (lens[i] + corr[i]) / rate[i] > t + 1e-9:
                 continue
             ln = np.arange(1, n - pos + 1)
             entry = np.minimum(dq[i, pos], dq[i, pos:n])
-            # Own walk + transit (the entry cell counted once) + segment.
-            time = (lens[i] + np.maximum(entry - 1.0, 0.0) + ln) / rate[i]
+            # Own walk + transit (the entry cell counted once) + segment, + the last round's correction.
+            time = (lens[i] + corr[i] + np.maximum(entry - 1.0, 0.0) + ln) / rate[i]
             ok = np.flatnonzero(time <= t + 1e-9)
             if not len(ok):
                 continue
@@ -118,47 +124,77 @@ def split_remaining(
         orders: list[tuple[int, ...]] = list(itertools.permutations(range(k)))[:_MAX_ORDERS]
     else:
         orders = [tuple(np.argsort(dq[:, 0], kind="stable").tolist())]
-    total = float(lens.sum() + n)
-    hi = max(float(((lens + dq.max(axis=1) + n) / rate).min()), float((lens / rate).max()))
-    lo = total / float(rate.sum()) * 0.5
-    best: tuple[float, list[tuple[int, int, int]]] | None = None
-    for order in orders:
-        if cut(order, hi) is None:
-            continue
-        a, b = lo, hi if best is None else min(hi, best[0])
-        if cut(order, b) is None:
-            continue
-        for _ in range(40):
-            mid = 0.5 * (a + b)
-            if cut(order, mid) is None:
-                a = mid
-            else:
-                b = mid
-            if b - a <= 1e-3 * b:
-                break
-        segs = cut(order, b)
-        if segs is not None and (best is None or b < best[0]):
-            best = (b, segs)
-    if best is None:
+
+    def best_cut(corr: npt.NDArray[np.float64]) -> list[tuple[int, int, int]] | None:
+        lc = lens + corr
+        hi = max(float(((lc + dq.max(axis=1) + n) / rate).min()), float((lc / rate).max())) + 1.0
+        lo = max(float((lc.sum() + n) / float(rate.sum()) * 0.5), 0.0)
+        best: tuple[float, list[tuple[int, int, int]]] | None = None
+        for order in orders:
+            if cut(order, hi, corr) is None:
+                continue
+            a, b = lo, hi if best is None else min(hi, best[0])
+            if cut(order, b, corr) is None:
+                continue
+            for _ in range(40):
+                mid = 0.5 * (a + b)
+                if cut(order, mid, corr) is None:
+                    a = mid
+                else:
+                    b = mid
+                if b - a <= 1e-3 * b:
+                    break
+            segs = cut(order, b, corr)
+            if segs is not None and (best is None or b < best[0]):
+                best = (b, segs)
+        return None if best is None else best[1]
+
+    def build(segs: list[tuple[int, int, int]]) -> tuple[npt.NDArray[np.int32], list[list[Cell]], list[float]]:
+        """Owner, walks, and each walk's length minus what the cut priced it at."""
+        own_owner = owner.copy()
+        paths = [list(p) for p in walks]
+        priced = [float(len(p)) for p in walks]
+        for i, s0, s1 in segs:
+            seg = q[s0:s1]
+            if dq[i, s1 - 1] < dq[i, s0]:
+                seg = seg[::-1]
+            priced[i] = lens[i] + max(min(dq[i, s0], dq[i, s1 - 1]) - 1.0, 0.0) + len(seg)
+            own_first = paths[i] + _join(paths[i][-1], seg, traversable)
+            # Alternatives the cut did not price: segment first, then the own cells; or one walk of both.
+            lead = [starts[i], *_join(starts[i], seg, traversable)]
+            rest = own[i] & cover & (own_owner == i)
+            seg_first = lead + walk(rest, lead[-1])[1:] if rest.any() else lead
+            region = rest.copy()
+            for c in seg:
+                if pool[c] and own_owner[c] < 0:
+                    own_owner[c] = i
+                    region[c] = True
+            merged = walk(region, starts[i])
+            paths[i] = min((own_first, seg_first, merged), key=len)
+        return own_owner, paths, [len(p) - pr for p, pr in zip(paths, priced, strict=True)]
+
+    corr = np.zeros(k)
+    result: tuple[float, npt.NDArray[np.int32], list[list[Cell]]] | None = None
+    for _ in range(_ROUNDS):
+        # The cut prices each survivor's walk as own walk + transit + segment; the walk finally chosen
+        # (e.g. one walk of both) differs, so re-cut with the difference until times stop improving.
+        segs = best_cut(corr)
+        if segs is None:
+            break
+        own_owner, paths, miss = build(segs)
+        span = max(len(p) / rt for p, rt in zip(paths, rates, strict=True))
+        if result is not None and span >= result[0]:
+            break
+        result = (span, own_owner, paths)
+        corr = corr + np.asarray(miss)
+    if result is None:
         return None
-    paths = [list(p) for p in walks]
-    for i, s0, s1 in best[1]:
-        seg = q[s0:s1]
-        if dq[i, s1 - 1] < dq[i, s0]:
-            seg = seg[::-1]
-        own_first = paths[i] + _join(paths[i][-1], seg, traversable)
-        # Alternatives the cut did not price: segment first, then the own cells; or one walk of both.
-        lead = [starts[i], *_join(starts[i], seg, traversable)]
-        rest = own[i] & cover & (owner == i)
-        seg_first = lead + walk(rest, lead[-1])[1:] if rest.any() else lead
-        region = rest.copy()
-        for c in seg:
-            if pool[c] and owner[c] < 0:
-                owner[c] = i
-                region[c] = True
-        merged = walk(region, starts[i])
-        paths[i] = min((own_first, seg_first, merged), key=len)
-    return RemainingSplit(owner=owner, paths=tuple(tuple(p) for p in paths))
+    _, final_owner, final_paths = result
+    if polish is not None:
+        # Shorten each chosen walk once, after the cut (polishing inside the rounds costs more than it buys).
+        cover_left = cover & (final_owner >= 0)
+        final_paths = [polish(p, cover_left & (final_owner == i)) for i, p in enumerate(final_paths)]
+    return RemainingSplit(owner=final_owner, paths=tuple(tuple(p) for p in final_paths))
 
 
 def _join(at: Cell, seg: list[Cell], traversable: npt.NDArray[np.bool_]) -> list[Cell]:

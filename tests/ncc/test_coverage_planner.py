@@ -6,6 +6,7 @@ from scipy import ndimage
 
 from sarmesh.errors import PlanningError
 from sarmesh.ncc.coverage_planner import CoveragePlan, PlannerRobot, plan_coverage
+from sarmesh.ncc.grid_geometry import Cell
 from sarmesh.ncc.mission import MissionDefinition, mission_from_grid
 from tests.ncc import maps
 
@@ -72,13 +73,54 @@ def test_mixed_fleet_shares_follow_speed(seed: int) -> None:
     assert abs(sizes[0] / sum(sizes) - 0.6) < 0.02
 
 
-@pytest.mark.parametrize("seed", range(3))
+def best_three_way_tree_split(free: np.ndarray) -> float:
+    """Smallest worst |size − n/3| ÷ (n/3) over all splits of a tree-shaped free space into 3 connected parts.
+
+    In a tree every split into 3 connected parts removes exactly 2 edges, so trying every pair is exhaustive.
+    """
+    cells: list[Cell] = [(int(r), int(c)) for r, c in np.argwhere(free).tolist()]
+    nbrs = {c: [(c[0] + dr, c[1] + dc) for dr, dc in ((1, 0), (-1, 0), (0, 1), (0, -1))] for c in cells}
+    edges = sum(1 for c in cells for d in nbrs[c] if d in nbrs) // 2
+    assert edges == len(cells) - 1, "not a tree"
+    # Iterative DFS from cells[0]: entry/exit times and subtree sizes.
+    tin: dict[Cell, int] = {}
+    tout: dict[Cell, int] = {}
+    size: dict[Cell, int] = {}
+    clock = 0
+    stack: list[tuple[Cell, Cell | None, bool]] = [(cells[0], None, False)]
+    while stack:
+        c, parent, done = stack.pop()
+        if done:
+            tout[c] = clock
+            size[c] = 1 + sum(size[d] for d in nbrs[c] if d in nbrs and d != parent)
+            continue
+        tin[c] = clock
+        clock += 1
+        stack.append((c, parent, True))
+        stack.extend((d, c, False) for d in nbrs[c] if d in nbrs and d != parent)
+    others = cells[1:]  # cutting the edge above a non-root cell splits off its subtree
+    s = np.array([size[c] for c in others], dtype=np.float64)
+    a = np.array([tin[c] for c in others])
+    b = np.array([tout[c] for c in others])
+    n = float(len(cells))
+    anc = (a[:, None] <= a[None, :]) & (a[None, :] < b[:, None]) & ~np.eye(len(others), dtype=bool)
+    disjoint = ~anc & ~anc.T & ~np.eye(len(others), dtype=bool)
+    t = n / 3.0
+    nested = np.maximum(np.maximum(abs(s[None, :] - t), abs(s[:, None] - s[None, :] - t)), abs(n - s[:, None] - t))
+    apart = np.maximum(np.maximum(abs(s[:, None] - t), abs(s[None, :] - t)), abs(n - s[:, None] - s[None, :] - t))
+    worst = np.minimum(np.where(anc, nested, np.inf).min(), np.where(disjoint, apart, np.inf).min())
+    return float(worst / t)
+
+
+@pytest.mark.parametrize("seed", range(6))
 def test_maze(seed: int) -> None:
-    mission = mission_from_grid("t", maps.maze(31, seed), 1.0)
+    occ = maps.maze(31, seed)
+    mission = mission_from_grid("t", occ, 1.0)
     plan = plan_coverage(mission, ground(31, [(1, 1), (29, 29), (1, 29)]))
-    # Known weakness: in a perfect maze (a tree) boundary moves get stuck at junctions; shares land within
-    # ~20 % of target, not 2 %. Connectivity, exactly-once and valid walks still hold.
-    check_plan(plan, mission, share_tol=0.2)
+    # Shares within 2 % of target wherever some connected split gets there; on mazes where none does (a
+    # perfect maze is a tree: a split is a choice of cut edges), within one percentage point of the best one.
+    best = best_three_way_tree_split(occ == 0)
+    check_plan(plan, mission, share_tol=max(0.02, best + 0.01))
 
 
 @pytest.mark.parametrize("seed", range(3))
