@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 from sarmesh.cli import fleet_table
 from sarmesh.errors import SarmeshError
+from sarmesh.geo import GeoOrigin, wgs84_from_enu
 from sarmesh.middleware import keys
 from sarmesh.middleware.config import ZenohConfig
 from sarmesh.middleware.registry import FleetEvent, Registry, RobotEntry
@@ -31,6 +32,7 @@ from sarmesh.schemas.detections import DetectionAck
 from sarmesh.schemas.ncc import CoverageAssignment, MapLayerDelta
 
 MISSION = "demo"
+ORIGIN = GeoOrigin(-34.6037, -58.3816, 25.0)
 
 # A 12 x 8 m rubble field, 1 m cells: '@' rubble (blocks ground robots; the drone flies over it).
 AREA = [
@@ -142,9 +144,11 @@ def run_demo(duration_s: float | None = None, quiet: bool = False, drone: bool =
             say("no drone agent in this build: ground robots only")
             drone = False
         if drone:
+            # The simulated autopilot boots at a geodetic home: put it at (6, 0.5) in the mission frame.
+            lat, lon, alt = wgs84_from_enu(ORIGIN, 6.0, 0.5, 0.0)
             robots["drone-1"] = (
                 "drone",
-                "sim://?gps_lock_s=1",
+                f"sim://?gps_lock_s=1&home={lat:.8f},{lon:.8f},{alt:.2f}",
                 "survey_altitude_m = 3.0\ntakeoff_altitude_m = 3.0\nmax_speed_mps = 3.0\n",
             )
         children = {}

@@ -156,6 +156,9 @@ class NccOptions(cfgmod.Section):
     ack_timeout_s: Annotated[float, Field(gt=0.0, le=60.0)] = 2.0
     dispatch_retry_max_s: Annotated[float, Field(gt=0.0, le=600.0)] = 5.0
     detection_batch: Annotated[int, Field(ge=1, le=100_000)] = 2000
+    #: A robot that rejected or failed its survey gets a share again after this long (reasons such as
+    #: "no GPS fix yet", "e-stop engaged" or "busy" pass); it doubles on every repeat, up to 10 minutes.
+    bench_s: Annotated[float, Field(gt=0.0, le=3600.0)] = 15.0
 
 
 class NccConfig(cfgmod.Section):
@@ -335,7 +338,8 @@ class NccService:
         self._robots: dict[str, _Robot] = {}
         self._pending: dict[str, _Pending] = {}
         self._poses: dict[str, Telemetry] = {}
-        self._benched: set[str] = set()
+        # Robot id → (monotonic time it may have a share again, how many times in a row it was benched).
+        self._benched: dict[str, tuple[float, int]] = {}
         self._tasks: dict[str, _Task] = {}
         for row in store.tasks():
             if row["kind"] == "survey.area":
@@ -508,6 +512,8 @@ class NccService:
             deadline = min(deadline, *(p.deadline for p in self._pending.values()))
         if self._dirty_coverage():
             deadline = min(deadline, self._next_flush)
+        if self._benched:
+            deadline = min(deadline, *(t for t, _ in self._benched.values()))
         return deadline
 
     def _dirty_coverage(self) -> bool:
@@ -515,6 +521,15 @@ class NccService:
 
     def _tick(self) -> None:
         now = time.monotonic()
+        for rid in [r for r, (t, _) in self._benched.items() if t <= now and r not in self.state.fleet]:
+            entry = self._registry.get(rid) if self._registry is not None else None
+            cap = entry.descriptor.capability("survey.area") if entry is not None else None
+            if entry is None or not isinstance(cap, SurveyCapability):
+                continue
+            repeats = self._benched[rid][1]
+            self._benched[rid] = (float("inf"), repeats)  # back in; a new failure benches it again, longer
+            log.info("%s gets a share again after being benched %d time(s)", rid, repeats)
+            self._join(rid, cap, entry.descriptor, self._poses.get(rid))
         for rid in [r for r, p in self._pending.items() if p.deadline <= now]:
             p = self._pending.pop(rid)
             log.warning(
@@ -533,7 +548,7 @@ class NccService:
         if event.kind == FleetEventKind.LEFT:
             self._pending.pop(rid, None)
             self._poses.pop(rid, None)
-            self._benched.discard(rid)
+            self._benched.pop(rid, None)
             self._dispatcher.forget(rid)
             self._robots.pop(rid, None)
             if rid in self.state.fleet:
@@ -544,7 +559,7 @@ class NccService:
         desc = event.descriptor
         assert desc is not None
         cap = desc.capability("survey.area")
-        self._benched.discard(rid)
+        self._benched.pop(rid, None)
         if not isinstance(cap, SurveyCapability):
             self._count("robots_without_survey")
             log.info("%s (%s) does not advertise survey.area; no area for it", rid, desc.model)
@@ -675,14 +690,17 @@ class NccService:
         if self.state.versions.get(rid) != task.version or rid not in self.state.fleet:
             return  # a superseded assignment (preempted) or a robot already gone
         if state == TaskState.SUCCEEDED:
+            self._benched.pop(rid, None)
             missing = [c for c in task.cells if not self.state.covered[c]]
             if missing and self.state.remaining() > 0:
                 log.warning("%s finished without reporting %d of its cells; re-planning them", rid, len(missing))
                 self._plan(lambda: self.state.replan(f"{rid} left {len(missing)} cells unreported"), "unreported")
             return
-        # The robot could not do its share: take it out of the plan until it re-announces itself.
+        # The robot could not do its share: take it out of the plan for a while (or until it re-announces).
         self._count("robots_benched")
-        self._benched.add(rid)
+        repeats = self._benched.get(rid, (0.0, 0))[1] + 1
+        back = min(self.options.bench_s * 2 ** (repeats - 1), 600.0)
+        self._benched[rid] = (time.monotonic() + back, repeats)
         self._robots.pop(rid, None)
         log.warning("%s ended its survey %s (%s); its cells go to the others", rid, state.value, reason)
         self._plan(lambda: self.state.lost(rid), f"after {rid}'s survey {state.value}")

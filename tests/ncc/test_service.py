@@ -170,13 +170,21 @@ class ScriptedRobot:
 
 
 class Rig:
-    def __init__(self, mission_id: str, factory: Callable[..., Session], tmp: Path, mission: MissionDefinition) -> None:
+    def __init__(
+        self,
+        mission_id: str,
+        factory: Callable[..., Session],
+        tmp: Path,
+        mission: MissionDefinition,
+        options: NccOptions = OPTIONS,
+    ) -> None:
         self.mission_id, self.factory, self.tmp, self.mission = mission_id, factory, tmp, mission
+        self.options = options
         self.port = free_port()
         self.ncc_session = factory(self.port)
         self.db = tmp / "mission.sqlite"
         self.store = MissionStore(self.db, "NORMAL")
-        self.service = NccService(self.ncc_session, mission, self.store, options=OPTIONS)
+        self.service = NccService(self.ncc_session, mission, self.store, options=options)
         self.robots: list[ScriptedRobot] = []
 
     def robot(self, robot_id: str, x_m: float, y_m: float, **kw: object) -> ScriptedRobot:
@@ -190,7 +198,7 @@ class Rig:
         self.service.close()
         self.store.close()
         self.store = MissionStore(self.db, "NORMAL")
-        self.service = NccService(self.ncc_session, self.mission, self.store, options=OPTIONS)
+        self.service = NccService(self.ncc_session, self.mission, self.store, options=self.options)
 
     def close(self) -> None:
         for r in self.robots:
@@ -300,6 +308,22 @@ def test_robot_that_rejects_its_survey_hands_its_cells_to_the_others(rig: Rig) -
     last = good.wait_request(3)
     assert set(last.cells) == coverable(rig.mission)
     assert rig.service.stats()["tasks_rejected"] == 1
+
+
+def test_a_benched_robot_gets_a_share_again_once_it_accepts(
+    mission: str, session_factory: Callable[..., Session], tmp_path: Path
+) -> None:
+    r = Rig(mission, session_factory, tmp_path, small_mission(), OPTIONS.model_copy(update={"bench_s": 0.3}))
+    try:
+        good = r.robot("good", 0.5, 0.5)
+        good.wait_request()
+        late = r.robot("late", 5.5, 3.5, reject_reason="no 3D GPS fix yet")
+        assert r.service.wait_for(lambda s: r.service.stats().get("robots_benched", 0) >= 1, 10.0)
+        late.reject_reason = None  # the fix arrived
+        assert r.service.wait_for(lambda s: "late" in s.fleet, 10.0), r.service.stats()
+        assert late.wait_request().cells
+    finally:
+        r.close()
 
 
 def test_fleet_that_cannot_cover_leaves_the_mission_untouched(

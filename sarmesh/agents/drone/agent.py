@@ -105,6 +105,7 @@ class DroneAgentConfig(Section):
     command_timeout_s: PosFloat = 1.0
     connect_timeout_s: NonNeg = 30.0
     link_loss_grace_s: NonNeg = 5.0
+    gps_wait_s: NonNeg = 30.0  # a task that needs a fix waits this long after start-up before it is refused
     takeoff_altitude_m: PosFloat = 10.0
     survey_altitude_m: PosFloat = 20.0
     min_altitude_m: PosFloat = 2.0
@@ -344,6 +345,7 @@ class DroneAgent(RobotAgent):
         self._failsafes_ok = False
         self._reboots_seen = 0
         self._estopped = False
+        self._started_at = time.monotonic()
         self._reserve_reason = ""
         self._guided_requested = 0.0
         self._link_lost_at: float | None = None
@@ -410,6 +412,7 @@ class DroneAgent(RobotAgent):
         from sarmesh.agents.drone.link import DEFAULT_STREAMS_HZ, ConnectionChanged
 
         c = self.cfg
+        self._started_at = time.monotonic()
         hz = max(self.telemetry_hz, 1.0)
         streams = {**DEFAULT_STREAMS_HZ, 33: hz, 32: hz, 30: hz}
         link_cls, url = backends.load("drone", self.url.raw)
@@ -687,8 +690,10 @@ class DroneAgent(RobotAgent):
         if moves and frac is not None and frac <= self.cfg.return_reserve_frac:
             return f"battery {frac:.0%} is at or below the {self.cfg.return_reserve_frac:.0%} return reserve"
         if moves and not st.gps_ok:
-            return "no 3D GPS fix (GUIDED flight needs a position)"
-        if moves and not st.armed and st.prearm_ok is False:
+            # Right after boot the autopilot is still acquiring a fix: accept, the task waits for it.
+            if time.monotonic() - self._started_at > self.cfg.gps_wait_s:
+                return "no 3D GPS fix (GUIDED flight needs a position)"
+        elif moves and not st.armed and st.prearm_ok is False:
             text = self._prearm_text()
             if text:
                 return f"autopilot refuses to arm: {text}"
@@ -765,6 +770,12 @@ class DroneAgent(RobotAgent):
             self.guided(ctx)
             self.fly_to(ctx, self.xy(), altitude_m, max(0.3, self.cfg.goal_tolerance_m), settle=False)
             return
+        if not st.gps_ok:
+            ctx.feedback(0.0, "waiting for a 3D GPS fix")
+            self._wait(ctx, lambda s: s.gps_ok, self.cfg.gps_wait_s, "a 3D GPS fix")
+            st = link.state
+            if not st.armed and st.prearm_ok is False and (text := self._prearm_text()):
+                raise TaskFailedError(ctx.task_id, f"autopilot refuses to arm: {text}")
         self.guided(ctx)
         self.check_abort(ctx)
         try:
