@@ -191,7 +191,7 @@ def cmd_keys(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from sarmesh.demo import run_demo
 
-    return run_demo(duration_s=args.duration, quiet=args.quiet, drone=args.drone)
+    return run_demo(duration_s=args.duration, quiet=args.quiet, drone=args.drone, verbose=args.verbose > 0)
 
 
 def build_parser() -> argparse.ArgumentParser:

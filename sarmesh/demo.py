@@ -19,6 +19,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from sarmesh.cli import fleet_table
 from sarmesh.errors import SarmeshError
 from sarmesh.geo import GeoOrigin, wgs84_from_enu
@@ -27,9 +29,10 @@ from sarmesh.middleware.config import ZenohConfig
 from sarmesh.middleware.registry import FleetEvent, Registry, RobotEntry
 from sarmesh.middleware.safety import EStopBroadcaster
 from sarmesh.middleware.session import open_session
+from sarmesh.ncc import grid_layers
 from sarmesh.procs import ProcessGroup, endpoint, free_port
 from sarmesh.schemas.detections import DetectionAck
-from sarmesh.schemas.ncc import CoverageAssignment, MapLayerDelta
+from sarmesh.schemas.ncc import CoverageAssignment, MapLayerDelta, MapLayerSnapshot
 
 MISSION = "demo"
 ORIGIN = GeoOrigin(-34.6037, -58.3816, 25.0)
@@ -117,7 +120,7 @@ def _estopped(entry: RobotEntry | None) -> bool:
     return entry is not None and entry.telemetry is not None and entry.telemetry.mode.value == "estopped"
 
 
-def run_demo(duration_s: float | None = None, quiet: bool = False, drone: bool = True) -> int:
+def run_demo(duration_s: float | None = None, quiet: bool = False, drone: bool = True, verbose: bool = False) -> int:
     """Run the mission; return 0 when every step succeeded. ``duration_s`` caps the coverage phase."""
 
     def say(text: str) -> None:
@@ -172,7 +175,10 @@ def run_demo(duration_s: float | None = None, quiet: bool = False, drone: bool =
             vision_cfg = group.write("vision.toml", _vision_toml(ports["segway-1"], str(group.dir / "outbox.db")))
             vision = group.start("vision", ["vision", "run", "--config", str(vision_cfg), "--frames", "3"])
 
-            free = sum(row.count(".") for row in AREA) + (sum(row.count("@") for row in AREA) if drone else 0)
+            # What counts is the NCC's own search layer: the cells the mission must cover.
+            snap = session.query(keys.map_layer(MISSION, "search"), None, MapLayerSnapshot, 10.0)[0]
+            searchable = {(int(r), int(c)) for r, c in zip(*np.nonzero(grid_layers.snapshot_array(snap)), strict=True)}
+            free = len(searchable)
             start = time.monotonic()
             killed = False
             shown = 0
@@ -180,7 +186,7 @@ def run_demo(duration_s: float | None = None, quiet: bool = False, drone: bool =
             while time.monotonic() - start < limit_s:
                 with board.cond:
                     board.cond.wait(1.0)
-                    covered = len(board.covered)
+                    covered = len(board.covered & searchable)
                     new_events, shown = board.events[shown:], len(board.events)
                 for e in new_events:
                     say(f"  [{time.monotonic() - start:5.1f} s] {e}")
@@ -194,7 +200,7 @@ def run_demo(duration_s: float | None = None, quiet: bool = False, drone: bool =
                 if covered >= free:
                     break
             with board.cond:
-                covered = len(board.covered)
+                covered = len(board.covered & searchable)
             say(f"coverage {covered}/{free} cells after {time.monotonic() - start:.0f} s")
             say(vision.wait_for("(acked", 90))
 
@@ -227,6 +233,8 @@ def run_demo(duration_s: float | None = None, quiet: bool = False, drone: bool =
             check=False,
         )
         say(report.stdout.strip() or report.stderr.strip())
+        if verbose:
+            say("NCC warnings:\n" + "\n".join(line for line in ncc.lines if "WARNING" in line or "ERROR" in line))
         if covered < free:
             say(f"demo ended with {free - covered} cells uncovered")
             return 1

@@ -249,6 +249,21 @@ def test_survey_of_grid_cells_reports_each_covered_cell_once(flight: Rig) -> Non
     assert sorted(covered) == sorted(cells), covered
 
 
+def test_a_newer_survey_preempts_the_running_one_and_flies(flight: Rig) -> None:
+    """What the NCC does on every re-plan: the new assignment replaces the old one mid-flight."""
+    airborne(flight)
+    t = flight.wait_telemetry(lambda t: True)
+    grid = GridSpec(origin_x_m=t.pose.x_m - 8.0, origin_y_m=t.pose.y_m - 8.0, cell_size_m=4.0, width=4, height=4)
+    old = SurveyParams(grid=grid, cells=tuple((r, c) for r in range(4) for c in range(4)), sweep_width_m=50.0)
+    new = SurveyParams(grid=grid, cells=((0, 0), (0, 1)), sweep_width_m=50.0, assignment_version=2)
+    with flight.client.submit(ROBOT, old, timeout_s=60) as first:
+        flight.wait_telemetry(lambda t: speed(t) > 1.0)
+        with flight.client.submit(ROBOT, new, timeout_s=60) as second:
+            with pytest.raises(TaskCanceledError, match="preempted"):
+                first.wait(10)
+            assert second.wait(65).state == TaskState.SUCCEEDED
+
+
 def test_goto_reaches_a_point_within_1_m(flight: Rig) -> None:
     airborne(flight)
     t = flight.wait_telemetry(lambda t: True)

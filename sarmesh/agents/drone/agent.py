@@ -803,7 +803,9 @@ class DroneAgent(RobotAgent):
         try:
             self._wait(ctx, reached, climb_s, f"{altitude_m:g} m", each=progress)
         except TaskCanceledError:
-            self.halt()
+            # Only stop here: a preempting task may take over at once, and a BRAKE queued now would
+            # land after its GUIDED and throw it out of the mode.
+            self._zero_velocity()
             raise
 
     def ensure_airborne(self, ctx: TaskContext, altitude_m: float) -> None:
@@ -867,7 +869,9 @@ class DroneAgent(RobotAgent):
         try:
             self._wait(ctx, arrived, limit, f"({xy[0]:.1f}, {xy[1]:.1f}, {altitude_m:.1f})", each=on_tick)
         except TaskCanceledError:
-            self.halt()
+            # Only stop here: a preempting task may take over at once, and a BRAKE queued now would
+            # land after its GUIDED and throw it out of the mode.
+            self._zero_velocity()
             raise
         return miss
 
