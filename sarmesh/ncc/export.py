@@ -163,10 +163,14 @@ def markdown_report(mission: MissionDefinition | None, store: MissionStore, regi
     for *_, rid, _sensor in cov:
         per_robot[rid] = per_robot.get(rid, 0) + 1
     if mission is not None:
-        total = int(mission.coverable().sum())
+        coverable = mission.coverable()
+        total = int(coverable.sum())
+        # Robots also sweep cells that need no search (rubble under a drone): count only searchable ones.
+        h, w = coverable.shape
+        done = sum(1 for r, c, *_ in cov if 0 <= r < h and 0 <= c < w and coverable[r, c])
         lines.append(
-            f"Searchable cells: {total} ({mission.grid.cell_size_m:g} m cells); covered: {len(cov)} "
-            f"({100.0 * len(cov) / max(total, 1):.1f} %)."
+            f"Searchable cells: {total} ({mission.grid.cell_size_m:g} m cells); covered: {done} "
+            f"({100.0 * done / max(total, 1):.1f} %); other cells swept: {len(cov) - done}."
         )
     else:
         lines.append(f"Covered cells: {len(cov)}.")

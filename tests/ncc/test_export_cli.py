@@ -104,3 +104,15 @@ def test_cli_plan_and_report(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     )
     assert json.loads(capsys.readouterr().out)["type"] == "FeatureCollection"
     assert _run(["mission", "report", "--db", str(tmp_path / "none.db")]) == 2
+
+
+def test_report_counts_only_searchable_cells(tmp_path: Path) -> None:
+    occ = np.zeros((2, 3), dtype=np.int8)
+    occ[0, 1] = 100  # rubble: needs no search, but a drone sweeps over it
+    mission = mission_from_grid("g", occ, 1.0)
+    with MissionStore(tmp_path / "m.db") as store:
+        st = MissionState(mission, store)
+        st.join(PlannerRobot("a", "air", (0, 0), 1.0, 1.0))
+        st.mark_covered("a", [(r, c) for r in range(2) for c in range(3)], "survey", 1)
+        md = markdown_report(mission, store, st.registry)
+    assert "Searchable cells: 5 (1 m cells); covered: 5 (100.0 %); other cells swept: 1." in md
