@@ -146,10 +146,17 @@ def _parse_kv(pairs: Sequence[str]) -> dict[str, Any]:
 
 
 def cmd_task_submit(args: argparse.Namespace) -> int:
+    from sarmesh.middleware.registry import Registry
     from sarmesh.middleware.tasks import TaskClient, parse_params
 
     params = parse_params(args.kind, _parse_kv(args.params))
     with tool_session(args) as session:
+        # A fresh session has no routes yet: wait until the robot is seen (its queryables are then routed).
+        with Registry(session, track_telemetry=False) as registry:
+            if not registry.wait_for(lambda r: args.robot in r, args.wait):
+                raise SarmeshError(
+                    f"robot {args.robot!r} not seen on mission {session.mission!r} within {args.wait:g} s"
+                )
         client = TaskClient(session, issuer=args.issuer)
         with client.submit(args.robot, params, timeout_s=args.timeout) as handle:
             print(f"accepted {handle.task_id} on {args.robot}", flush=True)
@@ -220,6 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("kind", help="e.g. locomotion.goto, survey.area, flight.takeoff")
     p.add_argument("params", nargs="*", metavar="KEY=VALUE")
     p.add_argument("--timeout", type=float, default=120.0)
+    p.add_argument("--wait", type=float, default=10.0, help="seconds to wait for the robot to be seen")
     p.add_argument("--issuer", default="cli")
     p.add_argument("--no-wait", dest="wait", action="store_false")
     p.set_defaults(func=cmd_task_submit)

@@ -60,9 +60,24 @@ class Board:
     acked: int = 0
     events: list[str] = field(default_factory=list)
 
+    version: int = 0
+    gap: bool = False
+
     def on_delta(self, msg: MapLayerDelta, key: str) -> None:
         with self.cond:
             self.covered.update((int(r), int(c)) for r, c, v in msg.cells if v > 0)
+            # A delta applies on top of exactly its base version; a gap means "ask for the snapshot".
+            if msg.base_version != self.version and msg.version > self.version:
+                self.gap = True
+            self.version = max(self.version, msg.version)
+            self.cond.notify_all()
+
+    def resync(self, snap: MapLayerSnapshot) -> None:
+        cells = grid_layers.snapshot_array(snap)
+        with self.cond:
+            self.covered.update((int(r), int(c)) for r, c in zip(*np.nonzero(cells), strict=True))
+            self.version = max(self.version, snap.version)
+            self.gap = False
             self.cond.notify_all()
 
     def on_assignment(self, msg: CoverageAssignment, key: str) -> None:
@@ -182,7 +197,7 @@ def run_demo(duration_s: float | None = None, quiet: bool = False, drone: bool =
             start = time.monotonic()
             killed = False
             shown = 0
-            last_print = 0.0
+            last_print = last_sync = 0.0
             while time.monotonic() - start < limit_s:
                 with board.cond:
                     board.cond.wait(1.0)
@@ -190,6 +205,12 @@ def run_demo(duration_s: float | None = None, quiet: bool = False, drone: bool =
                     new_events, shown = board.events[shown:], len(board.events)
                 for e in new_events:
                     say(f"  [{time.monotonic() - start:5.1f} s] {e}")
+                if board.gap or time.monotonic() - last_sync > 3.0:
+                    last_sync = time.monotonic()
+                    try:
+                        board.resync(session.query(keys.map_layer(MISSION, "coverage"), None, MapLayerSnapshot, 2.0)[0])
+                    except SarmeshError as exc:
+                        say(f"  coverage snapshot unavailable: {exc}")
                 if time.monotonic() - last_print > 10:
                     last_print = time.monotonic()
                     say(f"coverage {covered}/{free} cells, detections acknowledged: {board.acked}")

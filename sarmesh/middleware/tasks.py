@@ -21,8 +21,10 @@ from types import TracebackType
 from typing import Any, Self
 
 import zenoh
+from pydantic import TypeAdapter, ValidationError
 
 from sarmesh.errors import (
+    ConfigError,
     DecodeError,
     QueryTimeoutError,
     TaskCanceledError,
@@ -34,7 +36,7 @@ from sarmesh.errors import (
 from sarmesh.middleware import keys
 from sarmesh.middleware.session import Session, Subscription, undeclare_quietly
 from sarmesh.middleware.stats import DROPS
-from sarmesh.schemas.codec import decode, encode
+from sarmesh.schemas.codec import decode, describe, encode
 from sarmesh.schemas.geometry import Cell
 from sarmesh.schemas.tasks import (
     TaskAck,
@@ -631,15 +633,13 @@ class TaskClient:
             return handle.wait(timeout_s + 5.0)
 
 
+_PARAMS: TypeAdapter[TaskParams] = TypeAdapter(TaskParams)
+
+
 def parse_params(kind: str, values: Mapping[str, Any]) -> TaskParams:
     """Build task params from a kind and plain values (CLI / control panel); errors show the bad field."""
-    from pydantic import TypeAdapter, ValidationError
-
-    from sarmesh.errors import ConfigError
-    from sarmesh.schemas.codec import describe
-
     try:
-        result: TaskParams = TypeAdapter(TaskParams).validate_python({"kind": kind, **values})
+        result: TaskParams = _PARAMS.validate_python({"kind": kind, **values})
     except ValidationError as exc:
         raise ConfigError(f"task {kind}: {describe(exc)}") from exc
     return result

@@ -11,6 +11,7 @@ import pytest
 pytestmark = pytest.mark.integration
 
 
+@pytest.mark.timeout(420)  # the demo's own limit is 240 s of coverage plus start-up and the report
 def test_demo_covers_the_area_and_stops_every_robot() -> None:
     done = subprocess.run(
         [sys.executable, "-m", "sarmesh", "demo"], capture_output=True, text=True, timeout=600, check=False

@@ -15,7 +15,7 @@ import uuid
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Annotated, Any, Literal, Self
+from typing import Annotated, Any, Self
 
 from pydantic import Field
 
@@ -300,6 +300,3 @@ class AgentRuntime:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-AgentKind = Literal["kinematic", "segway", "drone"]
