@@ -88,7 +88,14 @@ def test_rmp_ramps_to_zero_without_commands(sim_process: SimProcess) -> None:
         else:
             pytest.fail("base never ramped back to zero")
         assert seen_moving
-        assert sim_process.control("state")["can0"]["v_mps"] == 0.0
+        # Zero counts on the wire is "below 1/332 m/s": the simulator may still be finishing its ramp.
+        # Let its own 100 Hz frames pace the wait until it reports a standstill.
+        for _ in range(300):
+            if sim_process.control("state")["can0"]["v_mps"] == 0.0:
+                break
+            assert bus.recv(timeout=2.0) is not None, "simulator went silent"
+        else:
+            pytest.fail(f"base still moving: {sim_process.control('state')['can0']}")
     finally:
         bus.shutdown()
 
