@@ -15,7 +15,7 @@ from collections.abc import Sequence
 
 from sarmesh.errors import ConfigError, TaskFailedError
 from sarmesh.middleware.backends import parse_url
-from sarmesh.middleware.capabilities import CapabilityImpl, EStop, Goto, ReturnHome, Survey, Velocity
+from sarmesh.middleware.capabilities import CallbackEStop, CapabilityImpl, Goto, ReturnHome, Survey, Velocity
 from sarmesh.middleware.tasks import TaskContext
 from sarmesh.schemas.geometry import Cell, Pose, Twist
 from sarmesh.schemas.robot import (
@@ -146,15 +146,6 @@ class _Survey(Survey):
                 done = []
 
 
-class _EStop(EStop):
-    def __init__(self, body: _Body) -> None:
-        super().__init__(EStopCapability(action="stop"))
-        self._body = body
-
-    def _engage(self) -> None:
-        self._body.halt()
-
-
 class KinematicAgent(RobotAgent):
     """A ground robot with goto, velocity, survey and e-stop, integrated in software."""
 
@@ -180,7 +171,7 @@ class KinematicAgent(RobotAgent):
             _Velocity(VelocityCapability(max_linear_mps=vmax, max_angular_radps=wmax), self.body),
             _Survey(SurveyCapability(speed_mps=vmax, sweep_width_m=1.0, platform=Platform.GROUND), self.body, wmax),
             ReturnHome(goto, self.home),
-            _EStop(self.body),
+            CallbackEStop(EStopCapability(action="stop"), self.body.halt),
         ]
 
     @classmethod

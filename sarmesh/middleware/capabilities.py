@@ -254,3 +254,20 @@ class EStop(CapabilityImpl):
 
     def _release(self) -> None:
         """Backend hook for release; the default keeps nothing latched below the runtime."""
+
+
+class CallbackEStop(EStop):
+    """An e-stop whose hooks are the agent's own methods, so an agent needs no class of its own for it."""
+
+    def __init__(
+        self, spec: EStopCapability, engage: Callable[[], None], release: Callable[[], None] | None = None
+    ) -> None:
+        super().__init__(spec)
+        self._on_engage, self._on_release = engage, release
+
+    def _engage(self) -> None:
+        self._on_engage()
+
+    def _release(self) -> None:
+        if self._on_release is not None:
+            self._on_release()

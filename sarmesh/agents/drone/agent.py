@@ -51,7 +51,7 @@ from sarmesh.errors import (
 )
 from sarmesh.geo import GeoOrigin, enu_from_wgs84, wgs84_from_enu
 from sarmesh.middleware import backends
-from sarmesh.middleware.capabilities import Camera, CapabilityImpl, EStop, Flight, Goto, Survey, Velocity
+from sarmesh.middleware.capabilities import CallbackEStop, Camera, CapabilityImpl, Flight, Goto, Survey, Velocity
 from sarmesh.middleware.config import Section
 from sarmesh.middleware.safety import EStopListener
 from sarmesh.middleware.session import Session
@@ -299,18 +299,6 @@ class _DroneCamera(Camera):
         self._agent.capture(ctx)
 
 
-class _DroneEStop(EStop):
-    def __init__(self, spec: EStopCapability, agent: DroneAgent) -> None:
-        super().__init__(spec)
-        self._agent = agent
-
-    def _engage(self) -> None:
-        self._agent.brake_hold()
-
-    def _release(self) -> None:
-        self._agent.release_estop()
-
-
 # ------------------------------------------------------------------------------------ the agent
 class DroneAgent(RobotAgent):
     """An ArduCopter-class multicopter: flight, goto, velocity, survey, mono camera and e-stop."""
@@ -387,7 +375,7 @@ class DroneAgent(RobotAgent):
                 ),
                 self,
             ),
-            _DroneEStop(EStopCapability(action=c.estop_action), self),
+            CallbackEStop(EStopCapability(action=c.estop_action), self.brake_hold, self.release_estop),
         ]
 
     @classmethod

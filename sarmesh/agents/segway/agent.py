@@ -39,7 +39,7 @@ from sarmesh.errors import (
     TaskFailedError,
 )
 from sarmesh.middleware import backends
-from sarmesh.middleware.capabilities import CapabilityImpl, EStop, Goto, ReturnHome, Survey, Velocity
+from sarmesh.middleware.capabilities import CallbackEStop, CapabilityImpl, Goto, ReturnHome, Survey, Velocity
 from sarmesh.middleware.config import Section
 from sarmesh.middleware.session import Session
 from sarmesh.middleware.tasks import TaskContext
@@ -304,18 +304,6 @@ class _SegwaySurvey(Survey):
         report(job, final=True)
 
 
-class _SegwayEStop(EStop):
-    def __init__(self, agent: SegwayAgent) -> None:
-        super().__init__(EStopCapability(action="stop"))
-        self._agent = agent
-
-    def _engage(self) -> None:
-        self._agent.estop()
-
-    def _release(self) -> None:
-        self._agent.release_estop()
-
-
 class SegwayAgent(RobotAgent):
     """A Segway RMP 400 (or 200) with goto, velocity, survey, return-home and e-stop."""
 
@@ -362,7 +350,7 @@ class SegwayAgent(RobotAgent):
                 self,
             ),
             ReturnHome(goto, self.home),
-            _SegwayEStop(self),
+            CallbackEStop(EStopCapability(action="stop"), self.estop, self.release_estop),
         ]
 
     @classmethod
