@@ -7,10 +7,15 @@ from collections.abc import Callable, Iterator
 from typing import Literal
 
 import pytest
+from hypothesis import settings
 
 from sarmesh.middleware.config import ZenohConfig
 from sarmesh.middleware.session import Session, open_session
 from sarmesh.procs import ProcessGroup, endpoint, free_port
+
+# The same examples on every run, so CI is repeatable; widen locally with --hypothesis-seed=random.
+settings.register_profile("sarmesh", derandomize=True, database=None)
+settings.load_profile("sarmesh")
 
 
 def loopback(

@@ -67,7 +67,14 @@ def test_shift_recovers_the_start_vertex(poly: np.ndarray, start: int) -> None:
     b = turning_function(np.roll(poly, -k, axis=0))  # b starts at a's vertex k
     m = turning_distances([a], [b])
     shift = float(m.shift[0, 0])
-    gap = min(abs(shift - a.lam[k]), 1 - abs(shift - a.lam[k]))
+    # A symmetric outline (a regular pentagon, say) has several equally right starts: any vertex j whose
+    # rolled outline has the same pattern as b's counts; for an asymmetric one that is vertex k alone.
+    starts = [
+        float(a.lam[j])
+        for j in range(len(poly))
+        if j == k or turning_distance(turning_function(np.roll(poly, -j, axis=0)), b) < _TOL
+    ]
+    gap = min(min(abs(shift - lam), 1 - abs(shift - lam)) for lam in starts)
     assert gap < 1.5 / 128
 
 
