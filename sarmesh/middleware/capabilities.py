@@ -20,11 +20,13 @@ from sarmesh.schemas.robot import (
     EStopCapability,
     FlightCapability,
     GotoCapability,
+    PayloadCapability,
     SurveyCapability,
     VelocityCapability,
 )
 from sarmesh.schemas.tasks import (
     CaptureParams,
+    DropParams,
     GotoParams,
     LandParams,
     ReturnHomeParams,
@@ -233,6 +235,53 @@ class Camera(CapabilityImpl):
 
     def task_kinds(self) -> Mapping[str, TaskKind]:
         return {"camera.capture": TaskKind(self.run, group=self.spec.name, policy=ConcurrencyPolicy.REJECT)}
+
+
+class PayloadDrop(CapabilityImpl):
+    """``payload.drop``: release one payload where the robot is (``spec.count`` of them on board).
+
+    The base class counts what is left and refuses once empty; a release the backend could not confirm
+    still counts as used, because a payload that may have fallen must never be reported as on board."""
+
+    def __init__(self, spec: PayloadCapability) -> None:
+        self.spec: PayloadCapability = spec
+        self._released = 0
+        self._sent = False
+
+    @property
+    def remaining(self) -> int:
+        """Payloads still on board."""
+        return max(0, self.spec.count - self._released)
+
+    def validate(self, req: TaskRequest) -> str | None:
+        """Refuse when nothing is left on board."""
+        if self.remaining == 0:
+            return f"no payload left on board (all {self.spec.count} released)"
+        return None
+
+    def run(self, ctx: TaskContext) -> None:
+        """Release one payload; feedback says where and how many remain."""
+        assert isinstance(ctx.params, DropParams)
+        index = self._released + 1
+        self._sent = False
+        try:
+            where = self._release(ctx, index)
+        finally:
+            if self._sent:
+                self._released += 1
+        ctx.feedback(1.0, f"payload {index}/{self.spec.count} released {where}; {self.remaining} left")
+
+    def mark_sent(self) -> None:
+        """For the hook: the release command is about to go out (from here on the payload counts as used)."""
+        self._sent = True
+
+    @abstractmethod
+    def _release(self, ctx: TaskContext, index: int) -> str:
+        """Backend hook: check it is safe, call :meth:`mark_sent` right before the actuator command,
+        release payload ``index`` and return where it happened (text). Raise a TaskError otherwise."""
+
+    def task_kinds(self) -> Mapping[str, TaskKind]:
+        return {"payload.drop": TaskKind(self.run, self.validate, group="payload", policy=ConcurrencyPolicy.REJECT)}
 
 
 class EStop(CapabilityImpl):

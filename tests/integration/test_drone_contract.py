@@ -34,8 +34,8 @@ from sarmesh.middleware.telemetry import subscribe_telemetry
 from sarmesh.procs import Child, ProcessGroup, agent_toml, endpoint, free_port
 from sarmesh.schemas import GotoParams, Mode, TaskState, Telemetry
 from sarmesh.schemas.geometry import GridSpec, Polygon
-from sarmesh.schemas.robot import EStopCapability, Platform
-from sarmesh.schemas.tasks import CaptureParams, ReturnHomeParams, SurveyParams, TakeoffParams
+from sarmesh.schemas.robot import EStopCapability, PayloadCapability, Platform
+from sarmesh.schemas.tasks import CaptureParams, DropParams, ReturnHomeParams, SurveyParams, TakeoffParams
 from tests.conftest import loopback
 
 pytestmark = pytest.mark.integration
@@ -73,6 +73,9 @@ sweep_overlap_frac = 0.2
 survey_altitude_m = 10.0
 estop_action = "brake_hold"
 return_reserve_frac = 0.25
+payload_count = 2
+payload_max_altitude_m = 8.0
+payload_max_speed_mps = 1.0
 """
 
 
@@ -158,7 +161,7 @@ def flight() -> Iterator[Rig]:
     """One drone for the flight sequence (take off, goto, survey, camera, e-stop, return home)."""
     import uuid
 
-    with ProcessGroup() as procs, open_rig(procs, f"t{uuid.uuid4().hex[:10]}", sim_url()) as rig:
+    with ProcessGroup() as procs, open_rig(procs, f"t{uuid.uuid4().hex[:10]}", sim_url(param_GRIP_ENABLE=1)) as rig:
         yield rig
 
 
@@ -173,6 +176,7 @@ def test_descriptor_and_telemetry_in_the_mission_frame(flight: Rig) -> None:
     assert d.platform == Platform.AIR and d.model == "arducopter"
     for cap in ("flight", "locomotion.goto", "locomotion.velocity", "survey.area", "camera.mono", "estop"):
         assert d.has(cap), cap
+    assert d.capability("payload.drop") == PayloadCapability(count=2)
     assert d.capability("estop") == EStopCapability(action="brake_hold")
     survey = d.capability("survey.area")
     assert survey is not None and survey.name == "survey.area"
@@ -314,6 +318,36 @@ def test_camera_capture_tags_images_with_the_mission_position(flight: Rig) -> No
     for m in images:
         x, y, z = (float(v) for v in m.split("(", 1)[1].split(")", 1)[0].split(","))
         assert math.dist((x, y, z), (t.pose.x_m, t.pose.y_m, t.pose.z_m)) < 1.0, (m, t.pose)
+
+
+def test_payload_drop_only_low_and_slow_then_counts_down_to_empty(flight: Rig) -> None:
+    airborne(flight)  # 10 m: above payload_max_altitude_m 8
+    too_high = pytest.raises(TaskFailedError, match="higher than payload_max_altitude_m 8: descend first")
+    with flight.client.submit(ROBOT, DropParams(), timeout_s=10) as h, too_high:
+        h.wait(15)
+    here = flight.wait_telemetry(lambda t: True)
+    low = GotoParams(x_m=here.pose.x_m + 3.0, y_m=here.pose.y_m, z_m=5.0, tolerance_m=0.3)
+    with flight.client.submit(ROBOT, low, timeout_s=30) as h:
+        assert h.wait(35).state == TaskState.SUCCEEDED
+    hover = flight.wait_telemetry(lambda t: speed(t) < 0.3)
+    released = []
+    for _ in range(2):  # the refused drop above did not use a payload
+        with flight.client.submit(ROBOT, DropParams(), timeout_s=10) as h:
+            final = h.wait(15)
+            messages = [s.message for s in h.statuses(0.2)]
+        assert final.state == TaskState.SUCCEEDED, (final, messages)
+        released += [m for m in messages if m.startswith("payload ")]
+    assert released[0].startswith("payload 1/2 released at (") and released[-1].endswith("; 0 left"), released
+    # The autopilot's own word that the gripper opened, and the place in the mission frame.
+    assert all("(Gripper load released)" in m for m in released), released
+    x, y = (float(v) for v in released[0].split("(", 1)[1].split(")", 1)[0].split(","))
+    assert math.dist((x, y), (hover.pose.x_m, hover.pose.y_m)) < 0.5, (released[0], hover.pose)
+    with pytest.raises(TaskRejectedError, match=r"no payload left on board \(all 2 released\)"):
+        flight.client.submit(ROBOT, DropParams())
+    # Back to 10 m, where the next test expects the drone.
+    back = GotoParams(x_m=hover.pose.x_m, y_m=hover.pose.y_m, z_m=10.0, tolerance_m=0.3)
+    with flight.client.submit(ROBOT, back, timeout_s=30) as h:
+        assert h.wait(35).state == TaskState.SUCCEEDED
 
 
 def test_estop_brakes_and_holds_and_cancels_the_task(flight: Rig) -> None:

@@ -51,7 +51,16 @@ from sarmesh.errors import (
 )
 from sarmesh.geo import GeoOrigin, enu_from_wgs84, wgs84_from_enu
 from sarmesh.middleware import backends
-from sarmesh.middleware.capabilities import CallbackEStop, Camera, CapabilityImpl, Flight, Goto, Survey, Velocity
+from sarmesh.middleware.capabilities import (
+    CallbackEStop,
+    Camera,
+    CapabilityImpl,
+    Flight,
+    Goto,
+    PayloadDrop,
+    Survey,
+    Velocity,
+)
 from sarmesh.middleware.config import Section
 from sarmesh.middleware.safety import EStopListener
 from sarmesh.middleware.session import Session
@@ -65,6 +74,7 @@ from sarmesh.schemas.robot import (
     GotoCapability,
     Health,
     Mode,
+    PayloadCapability,
     Platform,
     SurveyCapability,
     VelocityCapability,
@@ -129,6 +139,14 @@ class DroneAgentConfig(Section):
     battery_critical_volt: NonNeg = 9.9
     battery_low_mah: NonNeg = 0.0
     battery_critical_mah: NonNeg = 0.0
+    # payload.drop is advertised only when payload_count > 0. "gripper": MAV_CMD_DO_GRIPPER (ArduPilot's
+    # GRIP_ENABLE = 1); "servo": MAV_CMD_DO_SET_SERVO payload_release_pwm on SERVO<payload_servo>.
+    payload_count: Annotated[int, Field(ge=0, le=64)] = 0
+    payload_release: Literal["gripper", "servo"] = "gripper"
+    payload_servo: Annotated[int, Field(ge=1, le=16)] = 9
+    payload_release_pwm: Annotated[int, Field(ge=800, le=2200)] = 1900
+    payload_max_altitude_m: PosFloat = 15.0  # no release from higher up (drift, impact)
+    payload_max_speed_mps: PosFloat = 1.0  # hover first: a release at speed throws the payload
 
     @model_validator(mode="after")
     def _consistent(self) -> DroneAgentConfig:
@@ -299,6 +317,18 @@ class _DroneCamera(Camera):
         self._agent.capture(ctx)
 
 
+class _DronePayload(PayloadDrop):
+    def __init__(self, spec: PayloadCapability, agent: DroneAgent) -> None:
+        super().__init__(spec)
+        self._agent = agent
+
+    def validate(self, req: TaskRequest) -> str | None:
+        return super().validate(req) or self._agent.refusal(req.params.kind)
+
+    def _release(self, ctx: TaskContext, index: int) -> str:
+        return self._agent.release_payload(ctx, self.mark_sent)
+
+
 # ------------------------------------------------------------------------------------ the agent
 class DroneAgent(RobotAgent):
     """An ArduCopter-class multicopter: flight, goto, velocity, survey, mono camera and e-stop."""
@@ -377,6 +407,8 @@ class DroneAgent(RobotAgent):
             ),
             CallbackEStop(EStopCapability(action=c.estop_action), self.brake_hold, self.release_estop),
         ]
+        if c.payload_count:
+            self._caps.append(_DronePayload(PayloadCapability(count=c.payload_count), self))
 
     @classmethod
     def from_config(cls, cfg: AgentConfig) -> DroneAgent:
@@ -1006,6 +1038,41 @@ class DroneAgent(RobotAgent):
             raise TaskFailedError(ctx.task_id, f"camera reported a failed capture (image {image.index})")
         x, y = self.frame.enu(image.lat_deg, image.lon_deg)
         ctx.feedback(0.0, f"image {image.index} at ({x:.1f}, {y:.1f}, {image.rel_alt_m:.1f}) {image.file_url}".strip())
+
+    # --- payload ----------------------------------------------------------------------------------
+    def release_payload(self, ctx: TaskContext, mark_sent: Callable[[], None]) -> str:
+        """Release one payload here: on the ground, or hovering low and slow enough (config limits).
+        Returns where, in the mission frame; the autopilot's STATUSTEXT about it is appended."""
+        self.check_abort(ctx)
+        c, link = self.cfg, self.link()
+        st = link.state
+        pos = st.position
+        if pos is None:
+            raise TaskFailedError(ctx.task_id, "no position from the autopilot: a drop must be located")
+        if _flying(st):
+            if pos.rel_alt_m > c.payload_max_altitude_m:
+                raise TaskFailedError(
+                    ctx.task_id,
+                    f"{pos.rel_alt_m:.1f} m above home is higher than payload_max_altitude_m "
+                    f"{c.payload_max_altitude_m:g}: descend first",
+                )
+            speed = math.hypot(pos.vn_mps, pos.ve_mps)
+            if speed > c.payload_max_speed_mps:
+                raise TaskFailedError(
+                    ctx.task_id,
+                    f"moving at {speed:.1f} m/s, more than payload_max_speed_mps {c.payload_max_speed_mps:g}: "
+                    "hover first",
+                )
+        x, y = self.frame.enu(pos.lat_deg, pos.lon_deg)
+        mark = len(link.status_texts())
+        mark_sent()
+        if c.payload_release == "gripper":
+            self._command(ctx, "gripper release", lambda: link.gripper(release=True))
+        else:
+            self._command(ctx, "payload servo", lambda: link.set_servo(c.payload_servo, c.payload_release_pwm))
+        said = [t.text for t in link.status_texts()[mark:] if "ripper" in t.text or "ayload" in t.text]
+        where = f"at ({x:.1f}, {y:.1f}) m, {pos.rel_alt_m:.1f} m above home"
+        return f"{where} ({said[-1]})" if said else where
 
     # --- safety (non-blocking) --------------------------------------------------------------------
     def halt(self) -> None:

@@ -71,6 +71,11 @@ DEFAULT_PARAMS: dict[str, tuple[float, ParamType]] = {
     "RTL_SPEED": (0, _I16),
     "SRTL_ACCURACY": (2.0, _F),
     "WP_YAW_BEHAVIOR": (2, _I),
+    # AP_Gripper: off by default, as ArduCopter ships; GRIP_TYPE 1 = servo gripper, PWM per state.
+    "GRIP_ENABLE": (0, _I),
+    "GRIP_TYPE": (0, _I),
+    "GRIP_GRAB": (1900, _I16),
+    "GRIP_RELEASE": (1100, _I16),
     # Simulator-only knobs, named like ArduPilot SITL's SIM_* parameters.
     "SIM_GPS_DISABLE": (0, _I),
     "SIM_GPS_LOCK_S": (3.0, _F),
@@ -150,8 +155,6 @@ class CopterModel:
         self.origin = origin
         self.params: dict[str, float] = {k: float(v) for k, (v, _t) in DEFAULT_PARAMS.items()}
         self.param_types: dict[str, ParamType] = {k: t for k, (_v, t) in DEFAULT_PARAMS.items()}
-        for name, value in (params or {}).items():
-            self.set_param(name, value)
         self._rng = random.Random(seed)
         self.events: list[ModelEvent] = []
         self.time_s = 0.0
@@ -199,6 +202,12 @@ class CopterModel:
         self._auto_land_phase = ""
         self._brake = False
         self.mission_complete = False
+        self.gripper_released = False
+        self.gripper_releases = 0
+        self.servo_pwm: dict[int, int] = {}
+        # Last, so parameters with side effects on the state (SIM_BATT_REM) are not overwritten by it.
+        for name, value in (params or {}).items():
+            self.set_param(name, value)
 
     # ------------------------------------------------------------------ parameters
     def set_param(self, name: str, value: float) -> float:
@@ -433,6 +442,26 @@ class CopterModel:
         self._target_yaw = None
         self.yaw_rate = yaw_rate or 0.0
         return True
+
+    def do_gripper(self, action: int) -> MavResult:
+        """MAV_CMD_DO_GRIPPER (p2: 0 release, 1 grab). FAILED while GRIP_ENABLE is 0, as ArduCopter."""
+        if not self.p("GRIP_ENABLE") or action not in (0, 1):
+            return MavResult.FAILED
+        if action == 0:
+            self.gripper_released = True
+            self.gripper_releases += 1
+            self.text(Severity.INFO, "Gripper load released")
+        else:
+            self.gripper_released = False
+            self.text(Severity.INFO, "Gripper load grabbed")
+        return MavResult.ACCEPTED
+
+    def do_set_servo(self, servo: int, pwm: int) -> MavResult:
+        """MAV_CMD_DO_SET_SERVO: output ``pwm`` µs on SERVO1..16 (any PWM outside 800..2200 is refused)."""
+        if not 1 <= servo <= 16 or not 800 <= pwm <= 2200:
+            return MavResult.FAILED
+        self.servo_pwm[servo] = pwm
+        return MavResult.ACCEPTED
 
     def set_speed(self, speed_mps: float) -> None:
         """MAV_CMD_DO_CHANGE_SPEED: horizontal speed for the current navigation."""

@@ -1625,6 +1625,17 @@ class MavlinkLink:
         """MAV_CMD_IMAGE_STOP_CAPTURE."""
         self.command_long(MavCmd.IMAGE_STOP_CAPTURE, (0,), target_component=target_component)
 
+    # ------------------------------------------------------------------ payload
+    def gripper(self, *, release: bool, instance: int = 1) -> None:
+        """MAV_CMD_DO_GRIPPER: release (or grab) the payload gripper (ArduPilot: GRIP_ENABLE must be 1)."""
+        self.command_long(MavCmd.DO_GRIPPER, (instance, 0 if release else 1))
+
+    def set_servo(self, servo: int, pwm_us: int) -> None:
+        """MAV_CMD_DO_SET_SERVO: hold ``pwm_us`` on output SERVO<servo> (a release hook on a plain servo)."""
+        if not 1 <= servo <= 16 or not 800 <= pwm_us <= 2200:
+            raise CommandRejectedError(f"servo must be 1..16 and PWM 800..2200 us, got {servo}, {pwm_us}")
+        self.command_long(MavCmd.DO_SET_SERVO, (servo, pwm_us))
+
     # ------------------------------------------------------------------ parameters
     @staticmethod
     def _param_id(name: str) -> bytes:

@@ -469,6 +469,10 @@ class CopterSim:
             result = MavResult.ACCEPTED if ok else MavResult.FAILED
         elif command == MavCmd.DO_REPOSITION and is_int:
             result = self._reposition(from_deg_e7(x), from_deg_e7(y), z, frame, p[0])
+        elif command == MavCmd.DO_GRIPPER:
+            result = m.do_gripper(int(p[1]))
+        elif command == MavCmd.DO_SET_SERVO:
+            result = m.do_set_servo(int(p[0]), int(p[1]))
         elif command == MavCmd.CONDITION_YAW:
             result = self._condition_yaw(p)
         elif command == MavCmd.SET_MESSAGE_INTERVAL:

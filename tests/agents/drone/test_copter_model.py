@@ -67,3 +67,19 @@ def test_battery_critical_lands() -> None:
     for _ in range(3000):
         m.step(0.02)
     assert m.landed and not m.armed
+
+
+def test_battery_remaining_parameter_holds_from_boot() -> None:
+    m = CopterModel(ORIGIN, {"SIM_BATT_REM": 30.0})
+    assert abs(m.remaining_frac - 0.30) < 1e-9
+
+
+def test_gripper_is_refused_until_enabled_then_releases_and_says_so() -> None:
+    m = _flying()
+    assert m.do_gripper(0) == MavResult.FAILED and not m.gripper_released
+    m.set_param("GRIP_ENABLE", 1)
+    assert m.do_gripper(0) == MavResult.ACCEPTED and m.gripper_released and m.gripper_releases == 1
+    assert "Gripper load released" in _texts(m)
+    assert m.do_gripper(7) == MavResult.FAILED
+    assert m.do_set_servo(9, 1900) == MavResult.ACCEPTED and m.servo_pwm == {9: 1900}
+    assert m.do_set_servo(17, 1900) == MavResult.FAILED and m.do_set_servo(9, 3000) == MavResult.FAILED
