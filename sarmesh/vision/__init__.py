@@ -7,4 +7,5 @@ from sarmesh.middleware import backends as _backends
 
 _backends.register("camera", "synthetic", "sarmesh.vision.sources:SyntheticSource")
 _backends.register("camera", "file", "sarmesh.vision.sources:FileSource")
-_backends.register("camera", "v4l2", "sarmesh.vision.sources:V4L2Source")
+_backends.register("camera", "v4l2", "sarmesh.vision.sources:open_v4l2")
+_backends.register("camera", "synthetic-ground", "sarmesh.vision.sources:GroundSceneSource")

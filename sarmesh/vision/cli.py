@@ -139,7 +139,7 @@ def _run_on_mesh(cfg: Any, zenoh_cfg: Any, mission: str, stop: threading.Event) 
         print(f"vision {cfg.robot_id}: on mission {mission}, outbox {cfg.outbox_db}", file=sys.stderr, flush=True)
         if cfg.frame == "mission" and not link.poses.wait_first(cfg.pose_wait_s):
             print(f"vision {cfg.robot_id}: no telemetry pose within {cfg.pose_wait_s} s", file=sys.stderr, flush=True)
-        with VisionWorker(cfg, link.sink, pose_provider=link.poses.latest) as worker:
+        with VisionWorker(cfg, link.sink, pose_provider=link.poses.latest, pose_at=link.poses.at) as worker:
             worker.run(stop)
             print(json.dumps(dict(worker.counts)), file=sys.stderr, flush=True)
         # The stream ended: give the NCC time to acknowledge; what it does not stays on disk for the next run.

@@ -8,8 +8,11 @@ until the NCC acknowledges, so detections made while the NCC is unreachable are 
 
 from __future__ import annotations
 
+import bisect
+import math
 import threading
 import time
+from collections import deque
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Self
@@ -43,11 +46,34 @@ def load_vision_file(path: str | Path, overrides: tuple[str, ...] = ()) -> Visio
     return cfgmod.load(VisionFile, path, overrides=overrides)
 
 
-class PoseTracker:
-    """The latest pose of one robot from its telemetry, thread-safe; stale after ``max_age_s``."""
+def _lerp_angle(a: float, b: float, w: float) -> float:
+    return a + w * math.atan2(math.sin(b - a), math.cos(b - a))
 
-    def __init__(self, max_age_s: float = 2.0) -> None:
+
+def interpolate_pose(a: Pose, b: Pose, w: float) -> Pose:
+    """The pose a fraction ``w`` (0..1) of the way from ``a`` to ``b`` (angles the short way round)."""
+    return Pose(
+        x_m=a.x_m + w * (b.x_m - a.x_m),
+        y_m=a.y_m + w * (b.y_m - a.y_m),
+        z_m=a.z_m + w * (b.z_m - a.z_m),
+        roll_rad=_lerp_angle(a.roll_rad, b.roll_rad, w),
+        pitch_rad=_lerp_angle(a.pitch_rad, b.pitch_rad, w),
+        yaw_rad=_lerp_angle(a.yaw_rad, b.yaw_rad, w),
+    )
+
+
+class PoseTracker:
+    """The latest pose of one robot from its telemetry, thread-safe; stale after ``max_age_s``.
+
+    It also keeps the last ``history`` poses by the robot's stamp, so a frame can be given the pose at
+    its capture time (:meth:`at`): on a drone at 10 m/s, the latest 10 Hz pose can be a metre off."""
+
+    #: How far past the newest pose :meth:`at` still answers (ms): about one telemetry period at 10 Hz.
+    HOLD_MS = 150
+
+    def __init__(self, max_age_s: float = 2.0, history: int = 256) -> None:
         self.max_age_s = max_age_s
+        self._history: deque[tuple[int, Pose]] = deque(maxlen=history)
         self._lock = threading.Lock()
         self._first = threading.Event()
         self._pose: Pose | None = None
@@ -61,8 +87,28 @@ class PoseTracker:
             if telemetry.stamp_ms < self._stamp_ms:
                 return
             self._pose, self._stamp_ms, self._at = telemetry.pose, telemetry.stamp_ms, time.monotonic()
+            if not self._history or telemetry.stamp_ms > self._history[-1][0]:
+                self._history.append((telemetry.stamp_ms, telemetry.pose))
             self.samples += 1
         self._first.set()
+
+    def at(self, stamp_ms: int) -> Pose | None:
+        """The pose at ``stamp_ms`` (robot clock, ms since epoch), interpolated between the telemetry
+        samples around it; None outside the history (older, or more than :attr:`HOLD_MS` newer)."""
+        with self._lock:
+            hist = list(self._history)
+        if not hist:
+            return None
+        stamps = [s for s, _ in hist]
+        i = bisect.bisect_left(stamps, stamp_ms)
+        if i == len(hist):
+            return hist[-1][1] if stamp_ms - stamps[-1] <= self.HOLD_MS else None
+        if stamps[i] == stamp_ms:
+            return hist[i][1]
+        if i == 0:
+            return None
+        (s0, p0), (s1, p1) = hist[i - 1], hist[i]
+        return interpolate_pose(p0, p1, (stamp_ms - s0) / (s1 - s0))
 
     def latest(self) -> Pose | None:
         """The newest pose, or None when there is none or it is older than ``max_age_s`` (by receipt)."""

@@ -272,3 +272,45 @@ def render_checkerboard(
     H = camera.K @ np.column_stack([Rw[:, 0], Rw[:, 1], tw]) @ T
     out = cv2.warpPerspective(tex, H, (camera.width, camera.height), flags=cv2.INTER_LINEAR, borderValue=(128,))
     return np.asarray(out, dtype=np.uint8)
+
+
+def ground_scene(
+    n_objects: int,
+    *,
+    area_m: tuple[float, float, float, float],
+    victims: int = 0,
+    seed: int = 0,
+    size_m: tuple[float, float] = (0.7, 1.2),
+    gap_m: float = 1.5,
+) -> list[SceneObject]:
+    """Flat shapes lying on the ground (z = 0, facing up) inside ``area_m`` = (x0, y0, x1, y1) of the
+    mission frame, at least ``gap_m`` apart edge to edge; the first ``victims`` are at 35 deg C (a body)."""
+    x0, y0, x1, y1 = area_m
+    if not (x1 > x0 and y1 > y0) or n_objects < 0 or victims < 0:
+        raise VisionError(f"ground scene: bad area {area_m} or counts {n_objects}, {victims}")
+    rng = np.random.default_rng(seed)
+    placed: list[SceneObject] = []
+    attempts = 0
+    while len(placed) < n_objects:
+        attempts += 1
+        if attempts > 5000:
+            raise VisionError(f"could not place {n_objects} objects {gap_m} m apart in {area_m}")
+        size = float(rng.uniform(*size_m))
+        x = float(rng.uniform(x0 + size, x1 - size))
+        y = float(rng.uniform(y0 + size, y1 - size))
+        if any(math.dist((x, y), o.centre_m[:2]) < size + o.size_m + gap_m for o in placed):
+            continue
+        warm = len(placed) < victims
+        placed.append(
+            SceneObject(
+                kind=str(rng.choice(list(SHAPES))),
+                centre_m=(x, y, 0.0),
+                size_m=size,
+                spin_rad=float(rng.uniform(0, 2 * np.pi)),
+                tilt_rad=(math.pi, 0.0),  # the shape's normal points up (+z), towards a camera above
+                colour_bgr=(30, 30, 30),
+                temperature_c=35.0 if warm else 20.0,
+                label="person" if warm else "debris",
+            )
+        )
+    return placed

@@ -5,29 +5,41 @@
 * ``file:///dir?left=left_*.png&right=right_*.png`` - image sequences (sorted globs), or
   ``file:///path/left.mp4?right=/path/right.mp4`` - two videos;
 * ``v4l2:///dev/video0?right=/dev/video1&width=640&height=480&fps=15&fourcc=MJPG`` - two USB cameras
-  through ``cv2.VideoCapture`` (MJPG keeps two 640x480 streams on one USB 2.0 bus).
+  through ``cv2.VideoCapture`` (MJPG keeps two 640x480 streams on one USB 2.0 bus); without ``right``,
+  one camera (a mono source, for moving-mono stereo on a drone).
 
-``read()`` returns the next :class:`StereoFrame`, or None at the end of the stream; a broken device is a
-:class:`~sarmesh.errors.LinkError`.
+Mono sources (moving-mono stereo: the robot's motion makes the baseline):
+
+* ``synthetic-ground://scene?objects=8&victims=3&seed=1&area=0,0,60,40&fps=4&f_px=554`` - flat shapes lying
+  on the ground of the mission frame, rendered from the camera at the robot's current pose (the worker
+  attaches its pose provider and the camera mount); each frame carries the pose it was rendered from.
+
+``read()`` returns the next :class:`StereoFrame` (or :class:`MonoFrame`), or None at the end of the
+stream; a broken device is a :class:`~sarmesh.errors.LinkError`.
 """
 
 from __future__ import annotations
 
 import glob
+import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Self
 
 import cv2
+import numpy as np
 
-from sarmesh.errors import ConfigError, LinkError
+from sarmesh.errors import ConfigError, LinkError, VisionError
 from sarmesh.middleware.backends import BackendURL
 from sarmesh.schemas.geometry import Pose
 from sarmesh.vision._types import AnyArray
 from sarmesh.vision.calibration import StereoCalibration, stereo_from_parameters
-from sarmesh.vision.scene import SceneObject, random_scene, render
+from sarmesh.vision.camera import PinholeCamera
+from sarmesh.vision.mission_frame import CameraMount, camera_pose
+from sarmesh.vision.scene import SceneObject, ground_scene, intrinsics, random_scene, render
 
 
 @dataclass(frozen=True)
@@ -51,12 +63,19 @@ def _int(url: BackendURL, key: str, default: int) -> int:
         raise ConfigError(f"{url.raw}: {key} must be an integer") from exc
 
 
-class _Source:
-    calibration: StereoCalibration | None = None
+@dataclass(frozen=True)
+class MonoFrame:
+    """One capture of a single camera: image, optional thermal image (deg C), capture time (ms since
+    epoch), and for synthetic sources the robot pose it was rendered from and the objects in view."""
 
-    def read(self) -> StereoFrame | None:
-        raise NotImplementedError
+    image: AnyArray
+    stamp_ms: int
+    thermal: AnyArray | None = None
+    pose: Pose | None = None
+    truth: tuple[SceneObject, ...] = ()
 
+
+class _Device:
     def close(self) -> None:
         """Release the device or files (idempotent)."""
 
@@ -65,6 +84,24 @@ class _Source:
 
     def __exit__(self, et: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None) -> None:
         self.close()
+
+
+class _Source(_Device):
+    calibration: StereoCalibration | None = None
+
+    def read(self) -> StereoFrame | None:
+        raise NotImplementedError
+
+
+class _MonoSource(_Device):
+    #: Intrinsics the source knows (synthetic); real cameras need a calibration file.
+    camera: PinholeCamera | None = None
+
+    def read(self) -> MonoFrame | None:
+        raise NotImplementedError
+
+    def attach_pose(self, provider: Callable[[], Pose | None], mount: CameraMount) -> None:
+        """The robot's current pose and the camera mount (used by sources that render from them)."""
 
 
 class SyntheticSource(_Source):
@@ -132,6 +169,19 @@ class FileSource(_Source):
         self._caps = []
 
 
+def _open_v4l2(dev: str, url: BackendURL) -> Any:
+    w, h, fps = _int(url, "width", 640), _int(url, "height", 480), _int(url, "fps", 15)
+    cap = cv2.VideoCapture(dev, cv2.CAP_V4L2)
+    if not cap.isOpened():
+        raise LinkError(f"cannot open camera {dev}")
+    fourcc = url.query.get("fourcc", "MJPG")
+    cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter.fourcc(*fourcc[:4].ljust(4)))
+    cap.set(cv2.CAP_PROP_FRAME_WIDTH, w)
+    cap.set(cv2.CAP_PROP_FRAME_HEIGHT, h)
+    cap.set(cv2.CAP_PROP_FPS, fps)
+    return cap
+
+
 class V4L2Source(_Source):
     """Two V4L2 cameras."""
 
@@ -139,19 +189,13 @@ class V4L2Source(_Source):
         devices = [url.path, url.query.get("right", "")]
         if not devices[1]:
             raise ConfigError(f"{url.raw}: a stereo pair needs ?right=/dev/videoN")
-        w, h, fps = _int(url, "width", 640), _int(url, "height", 480), _int(url, "fps", 15)
-        self._caps = []
+        self._caps: list[Any] = []
         for dev in devices:
-            cap = cv2.VideoCapture(dev, cv2.CAP_V4L2)
-            if not cap.isOpened():
+            try:
+                self._caps.append(_open_v4l2(dev, url))
+            except LinkError:
                 self.close()
-                raise LinkError(f"cannot open camera {dev}")
-            fourcc = url.query.get("fourcc", "MJPG")
-            cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter.fourcc(*fourcc[:4].ljust(4)))
-            cap.set(cv2.CAP_PROP_FRAME_WIDTH, w)
-            cap.set(cv2.CAP_PROP_FRAME_HEIGHT, h)
-            cap.set(cv2.CAP_PROP_FPS, fps)
-            self._caps.append(cap)
+                raise
 
     def read(self) -> StereoFrame | None:
         # grab both first, then decode: keeps the two exposures as close in time as V4L2 allows.
@@ -167,13 +211,99 @@ class V4L2Source(_Source):
         self._caps = []
 
 
-def open_source(url: str) -> _Source:
+class V4L2MonoSource(_MonoSource):
+    """One V4L2 camera (``v4l2:///dev/video0`` without ``right``)."""
+
+    def __init__(self, url: BackendURL) -> None:
+        self._cap: Any = _open_v4l2(url.path, url)
+
+    def read(self) -> MonoFrame | None:
+        if self._cap is None or not self._cap.grab():
+            raise LinkError("camera stopped delivering frames")
+        stamp = int(time.time() * 1000)
+        return MonoFrame(self._cap.retrieve()[1], stamp)
+
+    def close(self) -> None:
+        if self._cap is not None:
+            self._cap.release()
+            self._cap = None
+
+
+def open_v4l2(url: BackendURL) -> _Source | _MonoSource:
+    """The ``v4l2`` backend: a stereo pair with ``?right=``, one camera without."""
+    return V4L2Source(url) if url.query.get("right") else V4L2MonoSource(url)
+
+
+class GroundSceneSource(_MonoSource):
+    """Ground objects rendered from the robot's current pose, ``fps`` frames a second (0 = unpaced)."""
+
+    def __init__(self, url: BackendURL) -> None:
+        f_px = float(url.query.get("f_px", 554.0))
+        w, h = _int(url, "width", 640), _int(url, "height", 480)
+        self.camera = PinholeCamera(intrinsics(f_px, w, h), np.eye(3), np.zeros(3), w, h)
+        try:
+            area = tuple(float(v) for v in url.query.get("area", "0,0,40,40").split(","))
+            fps = float(url.query.get("fps", 4.0))
+        except ValueError as exc:
+            raise ConfigError(f"{url.raw}: area must be x0,y0,x1,y1 (m) and fps a number") from exc
+        if len(area) != 4 or not fps >= 0:
+            raise ConfigError(f"{url.raw}: area must be x0,y0,x1,y1 (m) and fps >= 0")
+        try:
+            self.objects = ground_scene(
+                _int(url, "objects", 8),
+                area_m=(area[0], area[1], area[2], area[3]),
+                victims=_int(url, "victims", 3),
+                seed=_int(url, "seed", 0),
+            )
+        except VisionError as exc:
+            raise ConfigError(f"{url.raw}: {exc}") from exc
+        self.frames = _int(url, "frames", 0)
+        self._period = 1.0 / fps if fps > 0 else 0.0
+        self._next = time.monotonic()
+        self._i = 0
+        self._pose: Callable[[], Pose | None] | None = None
+        self._mount = CameraMount()
+        self._closed = threading.Event()
+
+    def attach_pose(self, provider: Callable[[], Pose | None], mount: CameraMount) -> None:
+        self._pose, self._mount = provider, mount
+
+    def read(self) -> MonoFrame | None:
+        if (self.frames and self._i >= self.frames) or self._closed.is_set():
+            return None
+        self._closed.wait(max(0.0, self._next - time.monotonic()))
+        self._next = max(self._next + self._period, time.monotonic())
+        self._i += 1
+        pose = self._pose() if self._pose is not None else None
+        cam = self.camera
+        assert cam is not None
+        if pose is None:  # nowhere to render from: a blank frame the worker skips for want of a pose
+            return MonoFrame(np.full((cam.height, cam.width, 3), 235, np.uint8), int(time.time() * 1000))
+        R, t = camera_pose(pose, self._mount)
+        view = render(PinholeCamera(cam.K, R, t, cam.width, cam.height), self.objects)
+        return MonoFrame(view.image, int(time.time() * 1000), view.thermal_c, pose, tuple(self.objects))
+
+    def close(self) -> None:
+        self._closed.set()
+
+
+def open_source(url: str) -> _Source | _MonoSource:
     """Open the camera source for ``url`` through the backend registry."""
     from sarmesh.middleware import backends
 
-    cls, parsed = backends.load("camera", url)
-    source: _Source = cls(parsed)
+    factory, parsed = backends.load("camera", url)
+    source: _Source | _MonoSource = factory(parsed)
     return source
 
 
-__all__ = ["FileSource", "StereoFrame", "SyntheticSource", "V4L2Source", "open_source"]
+__all__ = [
+    "FileSource",
+    "GroundSceneSource",
+    "MonoFrame",
+    "StereoFrame",
+    "SyntheticSource",
+    "V4L2MonoSource",
+    "V4L2Source",
+    "open_source",
+    "open_v4l2",
+]

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from sarmesh.errors import ConfigError, UnknownBackendError
+from sarmesh.errors import ConfigError, LinkError, UnknownBackendError
 from sarmesh.schemas.codec import decode, encode
 from sarmesh.schemas.detections import Detection3D
 from sarmesh.schemas.geometry import Pose
@@ -151,8 +151,8 @@ def test_unknown_camera_scheme_and_missing_files() -> None:
         open_source("rtsp://camera")
     with pytest.raises(ConfigError):
         open_source("file:///nonexistent-dir?left=*.png&right=*.png")
-    with pytest.raises(ConfigError):
-        open_source("v4l2:///dev/video0")  # no right camera
+    with pytest.raises(LinkError, match="cannot open camera /dev/sarmesh-no-such-camera"):
+        open_source("v4l2:///dev/sarmesh-no-such-camera")  # one camera: a mono source
 
 
 def test_cli_run_and_calibrate(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
