@@ -132,6 +132,8 @@ class _Record:
         self.thread: threading.Thread | None = None
         self.timer: threading.Timer | None = None
         self.lock = threading.Lock()
+        #: Tasks this one preempted: its thread waits (up to the stop grace) for them to end first.
+        self.preempts: list[_Record] = []
 
 
 class TaskServer:
@@ -263,10 +265,11 @@ class TaskServer:
             return None
         if kind.policy == ConcurrencyPolicy.REJECT:
             return f"busy with task {busy[0].request.task_id} ({busy[0].request.params.kind})"
+        # Stop them now, but wait for them on the new task's own thread: the query worker must reply at
+        # once, or a handler slow to stop would time out the preempting submit.
         for other in busy:
             self._stop(other, TaskState.CANCELED, f"preempted by task {record.request.task_id}")
-            if other.thread is not None:
-                other.thread.join(timeout=self._grace)
+        record.preempts = busy
         return None
 
     def _remember(self, record: _Record) -> None:
@@ -285,7 +288,6 @@ class TaskServer:
             stopped = record.stop_state is not None
         if stopped:  # canceled between the reply and now: the handler sees it at once
             ctx.cancelled.set()
-        self._publish(record, TaskState.ACCEPTED, 0.0, "")
         thread = threading.Thread(
             target=self._run, args=(record, kind, ctx), name=f"task-{record.request.task_id}", daemon=True
         )
@@ -302,6 +304,13 @@ class TaskServer:
         record.timer = timer
 
     def _run(self, record: _Record, kind: TaskKind, ctx: TaskContext) -> None:
+        # The preempted tasks end (terminal status out, robot released) before this one reports or acts.
+        deadline = time.monotonic() + self._grace
+        for other in record.preempts:
+            if other.thread is not None:
+                other.thread.join(timeout=max(0.0, deadline - time.monotonic()))
+        record.preempts = []
+        self._publish(record, TaskState.ACCEPTED, 0.0, "")
         self._publish(record, TaskState.RUNNING, 0.0, "")
         state, message = TaskState.SUCCEEDED, ""
         try:

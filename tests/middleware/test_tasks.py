@@ -199,6 +199,49 @@ def test_preempt_policy_cancels_the_running_task(rig: tuple[TaskClient, TaskServ
             second.wait(5)
 
 
+def test_preempting_submit_is_acked_at_once_and_runs_after_the_old_task_ended(
+    session_pair: tuple[Session, Session],
+) -> None:
+    """A handler slow to stop must not hold up the preempting submit's ack (the client's ack timeout is
+    far shorter than the stop grace here), and the new task acts only after the old one has ended."""
+    observer, robot = session_pair
+    release, first_started = threading.Event(), threading.Event()
+    order: list[str] = []
+
+    def slow_to_stop(ctx: TaskContext) -> None:
+        if not first_started.is_set():
+            first_started.set()
+            release.wait(30.0)  # ignores cancellation until the test lets go
+            order.append("old ended")
+            return
+        order.append("new running")
+
+    kinds = {"survey.area": TaskKind(slow_to_stop, group="motion", policy=ConcurrencyPolicy.PREEMPT)}
+    server = TaskServer(robot, ROBOT, kinds, stop_grace_s=30.0)
+    try:
+        wait_routed(observer, robot)
+        client = TaskClient(observer, issuer="test", ack_timeout_s=2.0)
+        from sarmesh.schemas.geometry import Polygon
+        from sarmesh.schemas.tasks import SurveyParams
+
+        area = SurveyParams(polygon=Polygon(vertices_m=((0, 0), (1, 0), (1, 1))), sweep_width_m=1.0)
+        with client.submit(ROBOT, area, timeout_s=60) as first:
+            assert first_started.wait(5)
+            with client.submit(ROBOT, area, timeout_s=60) as second:
+                assert second.ack is not None and second.ack.accepted  # acked while the old handler runs on
+                assert order == []
+                release.set()
+                with pytest.raises(TaskCanceledError, match="preempted"):
+                    first.wait(10)
+                assert second.wait(10).state == TaskState.SUCCEEDED
+                states = [s.state for s in second.statuses(0.2)]
+        assert order == ["old ended", "new running"]
+        assert states[0] == TaskState.ACCEPTED and states[-1] == TaskState.SUCCEEDED
+    finally:
+        release.set()
+        server.close()
+
+
 def test_garbage_queries_are_answered_with_an_error_and_counted(
     session_pair: tuple[Session, Session], rig: tuple[TaskClient, TaskServer, Script]
 ) -> None:

@@ -157,6 +157,14 @@ class ScriptedRobot:
             )
             return self.requests[count - 1]
 
+    def wait_version(self, version: int, timeout_s: float = 10.0) -> SurveyParams:
+        """The survey request carrying assignment ``version``, once its handler runs."""
+        with self.cond:
+            assert self.cond.wait_for(lambda: any(r.assignment_version == version for r in self.requests), timeout_s), (
+                f"{self.robot_id}: versions {[r.assignment_version for r in self.requests]}, wanted {version}"
+            )
+            return next(r for r in self.requests if r.assignment_version == version)
+
     def cover(self, cells: list[Cell] | None = None, finish: bool = False) -> None:
         """Report ``cells`` (default: the whole current area) covered; ``finish`` ends the task."""
         with self.cond:
@@ -278,8 +286,9 @@ def test_lost_robot_uncovered_cells_go_to_the_survivor(rig: Rig) -> None:
     done = sorted(pb.cells)[:3]
     b.cover(done)
     assert rig.service.wait_for(lambda s: all(s.covered[c] for c in done), 10.0)
+    # Alpha's two-robot share has reached its handler (it starts once the preempted one-robot task ended).
+    before = a.wait_version(rig.service.call(lambda s: s.versions["alpha"]))
     n = len(a.requests)
-    before = a.wait_request(n)
     b.leave()
     after = a.wait_request(n + 1)
     assert after.assignment_version > before.assignment_version
