@@ -30,11 +30,13 @@ from sarmesh.middleware.registry import FleetEvent, Registry, RobotEntry
 from sarmesh.middleware.safety import EStopBroadcaster
 from sarmesh.middleware.session import open_session
 from sarmesh.ncc import grid_layers
+from sarmesh.ncc.panel_auth import add_operator
 from sarmesh.procs import ProcessGroup, endpoint, free_port
 from sarmesh.schemas.detections import DetectionAck
 from sarmesh.schemas.ncc import CoverageAssignment, MapLayerDelta, MapLayerSnapshot
 
 MISSION = "demo"
+DEMO_OPERATOR, DEMO_PASSWORD = "demo", "sarmesh-demo"  # demo only: the panel lives as long as the demo
 ORIGIN = GeoOrigin(-34.6037, -58.3816, 25.0)
 
 # A 12 x 8 m rubble field, 1 m cells: '@' rubble (blocks ground robots; the drone flies over it).
@@ -107,7 +109,8 @@ def _ncc_toml(port: int, db: str) -> str:
         f'[zenoh]\nmode = "router"\nlisten = ["{endpoint(port)}"]\nmulticast = false\nlease_ms = 2000\n'
         "retry_max_ms = 300\n\n"
         f'[store]\npath = "{db}"\nsynchronous = "NORMAL"\n\n'
-        "[ncc]\njoin_wait_s = 3.0\nmap_flush_s = 0.2\n"
+        "[ncc]\njoin_wait_s = 3.0\nmap_flush_s = 0.2\n\n"
+        '[panel]\nlisten = "127.0.0.1:0"\noperators = "operators.toml"\n'
     )
 
 
@@ -151,9 +154,11 @@ def run_demo(duration_s: float | None = None, quiet: bool = False, drone: bool =
         )
         db = str(group.dir / "mission.sqlite")
         ncc_cfg = group.write("ncc.toml", _ncc_toml(ncc_port, db))
+        add_operator(group.dir / "operators.toml", DEMO_OPERATOR, DEMO_PASSWORD)
         say("starting the NCC and the robots (separate processes, loopback only)")
         ncc = group.start("ncc", ["ncc", "--config", str(ncc_cfg)])
-        ncc.wait_for("ncc up", 30)
+        panel = ncc.wait_for("ncc up", 30).rpartition("panel ")[2]
+        say(f"control panel: {panel} (demo login: {DEMO_OPERATOR} / {DEMO_PASSWORD})")
         robots = {
             "segway-1": ("segway", "sim://", "start_x_m = 0.5\nstart_y_m = 0.5\n"),
             "segway-2": ("segway", "sim://", "start_x_m = 11.5\nstart_y_m = 0.5\nstart_yaw_rad = 3.14159\n"),

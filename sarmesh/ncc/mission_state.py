@@ -202,18 +202,19 @@ class MissionState:
         self.store.add_event("info", "fleet", f"{robot.robot_id} joined ({robot.platform})")
         return out
 
-    def lost(self, robot_id: str) -> list[Assignment]:
-        """A robot's liveliness is gone: re-split what is not covered yet among the survivors."""
+    def lost(self, robot_id: str, why: str = "lost") -> list[Assignment]:
+        """A robot leaves the plan (liveliness gone, or ``why`` else: benched after a canceled or failed
+        survey): re-split what is not covered yet among the others."""
         if robot_id not in self.fleet:
             raise CommandRejectedError(f"unknown robot {robot_id!r}; fleet: {sorted(self.fleet)}")
         del self.fleet[robot_id]
-        self.store.add_event("warning", "fleet", f"{robot_id} lost")
+        self.store.add_event("warning", "fleet", f"{robot_id} {why}")
         if not self.fleet:
             self.plan = None
             return []
         if self.remaining() == 0:
             return []
-        return self.replan(f"{robot_id} lost")
+        return self.replan(f"{robot_id} {why}")
 
     def update_position(self, robot_id: str, cell: Cell) -> None:
         """Keep a fleet member's current cell fresh (from telemetry) so re-plans start where it is."""

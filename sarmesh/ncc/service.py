@@ -14,6 +14,7 @@ Dispatch is by capability: only robots that advertise ``survey.area`` are planne
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -161,6 +162,28 @@ class NccOptions(cfgmod.Section):
     bench_s: Annotated[float, Field(gt=0.0, le=3600.0)] = 15.0
 
 
+class PanelSection(cfgmod.Section):
+    """``[panel]``: the operator control panel (HTTP). Absent: no panel. It never runs without an operators file."""
+
+    #: ``host:port``; port 0 picks a free one (printed on start). Plain HTTP: keep it on loopback or a trusted link.
+    listen: str = "127.0.0.1:8080"
+    #: TOML with ``[[operator]] name, hash`` (``sarmesh ncc operator add``); relative to the config file.
+    operators: Path | None = None
+    session_ttl_s: Annotated[float, Field(gt=0.0, le=7 * 86400.0)] = 12 * 3600.0
+    login_max_failures: Annotated[int, Field(ge=1, le=1000)] = 5
+    login_window_s: Annotated[float, Field(gt=0.0, le=86400.0)] = 60.0
+    max_body_bytes: Annotated[int, Field(ge=1024, le=1 << 20)] = 64 * 1024
+    #: Issuer id of the panel's e-stops.
+    issuer: Id = "ncc-panel"
+
+    @model_validator(mode="after")
+    def _listen(self) -> PanelSection:
+        host, sep, port = self.listen.rpartition(":")
+        if not sep or not host or not port.isdigit() or int(port) > 65535:
+            raise ValueError(f"listen {self.listen!r} is not 'host:port'")
+        return self
+
+
 class NccConfig(cfgmod.Section):
     """The whole ``deploy/ncc.toml``."""
 
@@ -169,6 +192,7 @@ class NccConfig(cfgmod.Section):
     store: StoreSection
     registry: RegistrySection = RegistrySection()
     ncc: NccOptions = NccOptions()
+    panel: PanelSection | None = None
 
 
 def load_config(path: str | Path, overrides: tuple[str, ...] | list[str] = ()) -> tuple[NccConfig, Path]:
@@ -417,6 +441,93 @@ class NccService:
                     if left <= 0:
                         return False
                     self._cond.wait(left)
+
+    def fleet_snapshot(self, timeout_s: float = 5.0) -> list[dict[str, Any]]:
+        """Every robot the NCC knows (live, planned, benched or lost), as JSON-ready dicts (read-only).
+
+        Keys: ``robot_id``, ``live``, ``status`` (planned, pending, benched, joining, no-survey, lost), ``platform``,
+        ``model``, ``capabilities``, ``battery_frac``, ``mode``, ``health``, ``pose`` (x_m, y_m, z_m, yaw_rad),
+        ``telemetry_age_s``, ``assignment_version``, ``assigned_cells``, ``task_id``, ``task_state``,
+        ``benched_s`` (seconds until it gets a share again, None when not benched).
+        """
+
+        def build(s: MissionState) -> list[dict[str, Any]]:
+            live = self._registry.robots() if self._registry is not None else {}
+            now_m, now_ms = time.monotonic(), _now_ms()
+            out = []
+            for rid in sorted(set(live) | set(s.fleet) | set(s.assignments) | set(self._poses)):
+                entry = live.get(rid)
+                tel = self._poses.get(rid)
+                desc = entry.descriptor if entry is not None else None
+                info = self._robots.get(rid)
+                task = self._tasks.get(info.task_id) if info is not None and info.task_id else None
+                bench = self._benched.get(rid)
+                if rid in s.fleet:
+                    status = "planned"
+                elif rid in self._pending:
+                    status = "pending"
+                elif bench is not None:
+                    status = "benched"
+                elif entry is not None:
+                    status = "no-survey" if not desc or not desc.has("survey.area") else "joining"
+                else:
+                    status = "lost"
+                a = s.assignments.get(rid)
+                out.append(
+                    {
+                        "robot_id": rid,
+                        "live": entry is not None,
+                        "status": status,
+                        "platform": desc.platform.value if desc else None,
+                        "model": desc.model if desc else None,
+                        "capabilities": [c.name for c in desc.capabilities] if desc else [],
+                        "battery_frac": tel.battery_frac if tel else None,
+                        "mode": tel.mode.value if tel else None,
+                        "health": tel.health.value if tel else None,
+                        "pose": tel.pose.model_dump() if tel else None,
+                        "telemetry_age_s": max(now_ms - tel.stamp_ms, 0) / 1000.0 if tel else None,
+                        "assignment_version": s.versions.get(rid),
+                        "assigned_cells": len(a.cells) if a is not None else 0,
+                        "task_id": info.task_id if info is not None else None,
+                        "task_state": task.state if task is not None else None,
+                        "benched_s": (
+                            max(bench[0] - now_m, 0.0) if bench is not None and math.isfinite(bench[0]) else None
+                        ),
+                    }
+                )
+            return out
+
+        return self.call(build, timeout_s)
+
+    def operator_replan(self, operator: str, timeout_s: float = 10.0) -> list[str]:
+        """Operator: give benched robots a share again and re-split the uncovered area; returns the planned robots.
+
+        Raises CommandRejectedError when there is nothing to plan or the planner fails (the mission is unchanged).
+        """
+
+        def act(s: MissionState) -> list[str]:
+            now = time.monotonic()
+            for rid, (_, repeats) in list(self._benched.items()):
+                if rid not in s.fleet:
+                    self._benched[rid] = (now, repeats)
+            before = dict(s.versions)
+            self._tick()  # benched robots still on the mesh rejoin (each join re-plans)
+            if s.versions == before:
+                if not s.fleet:
+                    raise CommandRejectedError("no robot able to survey is in the fleet")
+                if s.remaining() == 0:
+                    raise CommandRejectedError("every searchable cell is covered; nothing to re-plan")
+                try:
+                    assignments = s.replan(f"operator request by {operator}")
+                except PlanningError as exc:
+                    self._count("plan_failures")
+                    raise CommandRejectedError(f"planning failed, the mission continues unchanged: {exc}") from exc
+                self._count("plans")
+                self._publish(assignments)
+            s.store.add_operator_action(operator, "replan", {"robots": sorted(s.fleet)})
+            return sorted(s.fleet)
+
+        return self.call(act, timeout_s)
 
     # --- Zenoh side: enqueue only ------------------------------------------------------------------
     def _enqueue(self, tag: str) -> Callable[[Any, str], None]:
@@ -703,7 +814,10 @@ class NccService:
         self._benched[rid] = (time.monotonic() + back, repeats)
         self._robots.pop(rid, None)
         log.warning("%s ended its survey %s (%s); its cells go to the others", rid, state.value, reason)
-        self._plan(lambda: self.state.lost(rid), f"after {rid}'s survey {state.value}")
+        self._plan(
+            lambda: self.state.lost(rid, f"benched for {back:.0f} s (survey {state.value})"),
+            f"after {rid}'s survey {state.value}",
+        )
 
     # --- telemetry and task feedback --------------------------------------------------------------
     def _on_pose(self, tel: Telemetry) -> None:
@@ -867,15 +981,27 @@ def run(cfg: NccConfig, base_dir: Path, stop: threading.Event, ready: Callable[[
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ConfigError(f"cannot create the directory of the mission store {path}: {exc}") from exc
+    operators = None
+    if cfg.panel is not None:
+        from sarmesh.ncc.control_panel import load_operators
+
+        operators = load_operators(cfg.panel, base_dir)  # refuse a panel without logins before opening anything
     with (
         MissionStore(path, cfg.store.synchronous) as store,
         open_session(cfg.zenoh, cfg.mission.id) as session,
         NccService(session, mission, store, gate_m=cfg.registry.gate_m, options=cfg.ncc) as service,
+        contextlib.ExitStack() as extras,
     ):
+        panel_note = ""
+        if cfg.panel is not None and operators is not None:
+            from sarmesh.ncc.control_panel import ControlPanel
+
+            panel = extras.enter_context(ControlPanel(service, cfg.panel, operators))
+            panel_note = f"; panel {panel.url}"
         if ready is not None:
             ready(
                 f"ncc up for mission {cfg.mission.id} on {list(cfg.zenoh.listen)}; store {path}; "
-                f"{100 * service.call(lambda s: s.covered_fraction()):.0f} % covered"
+                f"{100 * service.call(lambda s: s.covered_fraction()):.0f} % covered{panel_note}"
             )
         # A bounded wait, so the main thread runs signal handlers promptly.
         while not stop.wait(0.5):
@@ -887,6 +1013,7 @@ def run(cfg: NccConfig, base_dir: Path, stop: threading.Event, ready: Callable[[
 __all__ = [
     "NccConfig",
     "NccService",
+    "PanelSection",
     "build_mission",
     "load_config",
     "run",
