@@ -60,6 +60,7 @@ class Board:
     covered: set[tuple[int, int]] = field(default_factory=set)
     assignments: dict[str, CoverageAssignment] = field(default_factory=dict)
     acked: int = 0
+    acked_by: dict[str, int] = field(default_factory=dict)
     events: list[str] = field(default_factory=list)
 
     version: int = 0
@@ -93,6 +94,7 @@ class Board:
     def on_ack(self, msg: DetectionAck, key: str) -> None:
         with self.cond:
             self.acked += len(msg.detection_ids)
+            self.acked_by[msg.robot_id] = self.acked_by.get(msg.robot_id, 0) + len(msg.detection_ids)
             self.cond.notify_all()
 
     def on_fleet(self, event: FleetEvent) -> None:
@@ -131,6 +133,19 @@ def _vision_toml(robot_port: int, outbox: str) -> str:
         f'detectors = ["shape", "thermal"]\nframe = "mission"\noutbox_db = "{outbox}"\n'
         "pose_wait_s = 20\npose_max_age_s = 2\ndrain_timeout_s = 60\n\n"
         "[vision.mount]\nx_m = 0.30\nz_m = 0.60\n"
+    )
+
+
+def _drone_vision_toml(robot_port: int, outbox: str) -> str:
+    # Moving-mono stereo from the drone's one downward camera over small objects on the rubble field.
+    scene = "synthetic-ground://scene?objects=6&victims=2&seed=7&area=0.5,0.5,11.5,7.5&size=0.2,0.3&gap=0.6&fps=4"
+    return (
+        f'[mission]\nid = "{MISSION}"\n\n'
+        f'[zenoh]\nmode = "client"\nconnect = ["{endpoint(robot_port)}"]\nmulticast = false\n\n'
+        f'[vision]\nrobot_id = "drone-1"\nmode = "moving_mono"\nsource = "{scene}"\n'
+        f'detectors = ["shape", "thermal"]\nframe = "mission"\noutbox_db = "{outbox}"\n'
+        "min_baseline_m = 0.4\nmin_area_px = 30\npose_wait_s = 20\npose_max_age_s = 2\ndrain_timeout_s = 10\n\n"
+        "[vision.mount]\npitch_rad = 1.5707963\n"
     )
 
 
@@ -194,6 +209,11 @@ def run_demo(duration_s: float | None = None, quiet: bool = False, drone: bool =
             say(f"fleet registered; survey.area providers: {[d.robot_id for d in registry.providers('survey.area')]}")
             vision_cfg = group.write("vision.toml", _vision_toml(ports["segway-1"], str(group.dir / "outbox.db")))
             vision = group.start("vision", ["vision", "run", "--config", str(vision_cfg), "--frames", "3"])
+            if drone:
+                dv_cfg = group.write(
+                    "vision-drone.toml", _drone_vision_toml(ports["drone-1"], str(group.dir / "outbox-drone.db"))
+                )
+                group.start("vision-drone", ["vision", "run", "--config", str(dv_cfg)])
 
             # What counts is the NCC's own search layer: the cells the mission must cover.
             snap = session.query(keys.map_layer(MISSION, "search"), None, MapLayerSnapshot, 10.0)[0]
@@ -229,6 +249,10 @@ def run_demo(duration_s: float | None = None, quiet: bool = False, drone: bool =
                 covered = len(board.covered & searchable)
             say(f"coverage {covered}/{free} cells after {time.monotonic() - start:.0f} s")
             say(vision.wait_for("(acked", 90))
+            if drone:
+                with board.cond:
+                    n_drone = board.acked_by.get("drone-1", 0)
+                say(f"drone-1's camera (moving-mono stereo): {n_drone} detections stored by the NCC")
 
             estop = EStopBroadcaster(session, "operator")
             try:

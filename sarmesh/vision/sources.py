@@ -10,9 +10,10 @@
 
 Mono sources (moving-mono stereo: the robot's motion makes the baseline):
 
-* ``synthetic-ground://scene?objects=8&victims=3&seed=1&area=0,0,60,40&fps=4&f_px=554`` - flat shapes lying
-  on the ground of the mission frame, rendered from the camera at the robot's current pose (the worker
-  attaches its pose provider and the camera mount); each frame carries the pose it was rendered from.
+* ``synthetic-ground://scene?objects=8&victims=3&seed=1&area=0,0,60,40&size=0.7,1.2&gap=1.5&fps=4&f_px=554`` -
+  flat shapes (radius ``size`` m, ``gap`` m apart) lying on the ground of the mission frame, rendered from
+  the camera at the robot's current pose (the worker attaches its pose provider and the camera mount);
+  each frame carries the pose it was rendered from.
 
 ``read()`` returns the next :class:`StereoFrame` (or :class:`MonoFrame`), or None at the end of the
 stream; a broken device is a :class:`~sarmesh.errors.LinkError`.
@@ -243,17 +244,20 @@ class GroundSceneSource(_MonoSource):
         self.camera = PinholeCamera(intrinsics(f_px, w, h), np.eye(3), np.zeros(3), w, h)
         try:
             area = tuple(float(v) for v in url.query.get("area", "0,0,40,40").split(","))
-            fps = float(url.query.get("fps", 4.0))
+            size = tuple(float(v) for v in url.query.get("size", "0.7,1.2").split(","))
+            fps, gap = float(url.query.get("fps", 4.0)), float(url.query.get("gap", 1.5))
         except ValueError as exc:
-            raise ConfigError(f"{url.raw}: area must be x0,y0,x1,y1 (m) and fps a number") from exc
-        if len(area) != 4 or not fps >= 0:
-            raise ConfigError(f"{url.raw}: area must be x0,y0,x1,y1 (m) and fps >= 0")
+            raise ConfigError(f"{url.raw}: area must be x0,y0,x1,y1 (m), size lo,hi (m), fps and gap numbers") from exc
+        if len(area) != 4 or len(size) != 2 or not 0 < size[0] <= size[1] or not fps >= 0 or not gap >= 0:
+            raise ConfigError(f"{url.raw}: area must be x0,y0,x1,y1 (m), size 0 < lo <= hi (m), fps and gap >= 0")
         try:
             self.objects = ground_scene(
                 _int(url, "objects", 8),
                 area_m=(area[0], area[1], area[2], area[3]),
                 victims=_int(url, "victims", 3),
                 seed=_int(url, "seed", 0),
+                size_m=(size[0], size[1]),
+                gap_m=gap,
             )
         except VisionError as exc:
             raise ConfigError(f"{url.raw}: {exc}") from exc
