@@ -24,3 +24,7 @@ def test_demo_covers_the_area_and_stops_every_robot() -> None:
     assert re.search(r"Searchable cells: (\d+) \(1 m cells\); covered: \1 \(100\.0 %\)", out), out[-2000:]
     assert "demo finished: the area is covered" in out
     assert "estopped" in out and "outbox drained" in out
+    # The drone's camera found things by moving-mono stereo and the NCC stored them.
+    found = re.search(r"drone-1's camera \(moving-mono stereo\): (\d+) detections stored", out)
+    assert found is not None and int(found.group(1)) > 0, out[-2000:]
+    assert re.search(r"control panel: http://127\.0\.0\.1:\d+/", out), out[:2000]
