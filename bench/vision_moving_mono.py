@@ -29,20 +29,12 @@ ALT_M = 20.0
 DOWN = CameraMount(pitch_rad=math.pi / 2)
 
 
-def _area_centroid(v: np.ndarray) -> np.ndarray:
-    x, y = v[:, 0], v[:, 1]
-    x1, y1 = np.roll(x, -1), np.roll(y, -1)
-    cross = x * y1 - x1 * y
-    area = cross.sum() / 2.0
-    return np.array([((x + x1) * cross).sum() / (6 * area), ((y + y1) * cross).sum() / (6 * area), 0.0])
-
-
 def _errors(mono: MovingMonoStereo, baseline_m: float, seeds: range) -> tuple[list[float], list[float], int, int]:
     horiz, vert, found, total = [], [], 0, 0
     for seed in seeds:
         # A 16 m x 12 m patch: all of it in both views at 20 m up for baselines up to 4 m.
         objs = ground_scene(8, area_m=(-8.0, -6.0, 8.0, 6.0), seed=seed, size_m=(0.6, 1.0), gap_m=0.6)
-        centres = [_area_centroid(o.vertices_m()) for o in objs]
+        centres = [o.centroid_m() for o in objs]
         a = Pose(x_m=-baseline_m / 2, y_m=0.0, z_m=ALT_M, yaw_rad=0.01 * seed)
         b = Pose(x_m=baseline_m / 2, y_m=0.05, z_m=ALT_M + 0.1, yaw_rad=0.01 * seed + 0.02)
         res, cam_a = mono.process(render(mono.camera_at(a), objs).image, a, render(mono.camera_at(b), objs).image, b)

@@ -128,6 +128,18 @@ class SceneObject:
         local = np.hstack([outline, np.zeros((len(outline), 1))])
         return np.asarray(local @ self.plane_rotation().T + np.asarray(self.centre_m), np.float64)
 
+    def centroid_m(self) -> F64Array:
+        """World coordinates of the outline's area centroid: what a blob's or a polygon's centroid measures
+        (it differs from ``centre_m``, the outline's origin, for shapes such as the ell or the arrow)."""
+        c, s = math.cos(self.spin_rad), math.sin(self.spin_rad)
+        xy = shape_outline(self.kind) @ np.array([[c, s], [-s, c]]) * self.size_m
+        x, y = xy[:, 0], xy[:, 1]
+        x1, y1 = np.roll(x, -1), np.roll(y, -1)
+        cross = x * y1 - x1 * y
+        six_area = 3.0 * cross.sum()
+        local = np.array([((x + x1) * cross).sum() / six_area, ((y + y1) * cross).sum() / six_area, 0.0])
+        return np.asarray(local @ self.plane_rotation().T + np.asarray(self.centre_m), np.float64)
+
     def plane(self) -> tuple[F64Array, float]:
         """Unit normal ``n`` and offset ``d`` of the object's plane ``n . X = d`` (world frame)."""
         n = self.plane_rotation()[:, 2]

@@ -50,14 +50,6 @@ def _worker_toml(mission: str, router_port: int, outbox: str) -> str:
     )
 
 
-def _area_centroid(v: np.ndarray) -> np.ndarray:
-    x, y = v[:, 0], v[:, 1]
-    x1, y1 = np.roll(x, -1), np.roll(y, -1)
-    cross = x * y1 - x1 * y
-    area = cross.sum() / 2.0
-    return np.array([((x + x1) * cross).sum() / (6 * area), ((y + y1) * cross).sum() / (6 * area), 0.0])
-
-
 def test_drone_survey_finds_the_ground_victims_by_moving_mono_stereo(
     procs: ProcessGroup, mission: str, session_factory: Callable[..., Session]
 ) -> None:
@@ -88,7 +80,7 @@ def test_drone_survey_finds_the_ground_victims_by_moving_mono_stereo(
         worker.stop()
 
     truth = GroundSceneSource(parse_url(SCENE)).objects
-    centres = [_area_centroid(o.vertices_m()) for o in truth]
+    centres = [o.centroid_m() for o in truth]
     with cond:
         dets = list(got.values())
     assert dets, worker.output()

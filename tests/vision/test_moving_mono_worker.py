@@ -36,15 +36,6 @@ def _mono(**kw: object) -> dict[str, object]:
     return doc
 
 
-def _area_centroid(vertices_m: np.ndarray) -> np.ndarray:
-    """Centroid of a flat outline on the ground (what a blob's or polygon's centroid measures), z = 0."""
-    x, y = vertices_m[:, 0], vertices_m[:, 1]
-    x1, y1 = np.roll(x, -1), np.roll(y, -1)
-    cross = x * y1 - x1 * y
-    area = cross.sum() / 2.0
-    return np.array([((x + x1) * cross).sum() / (6 * area), ((y + y1) * cross).sum() / (6 * area), 0.0])
-
-
 class _Flight:
     """Poses along three lanes over the scene at 18 m, 1.5 m apart: the camera's track."""
 
@@ -76,7 +67,7 @@ def test_detections_land_on_the_ground_objects_in_the_mission_frame() -> None:
     # in time but not beyond max_pair_gap_s, so every frame after the very first completes a pair.
     assert counts["frames"] == 99 and counts["pairs"] == 98, counts
     truth = src.objects
-    centres = [_area_centroid(o.vertices_m()) for o in truth]
+    centres = [o.centroid_m() for o in truth]
     seen: set[int] = set()
     for d in got:
         assert d.frame == "mission" and d.robot_id == "drone-1"
@@ -218,3 +209,24 @@ def test_shipped_vision_configs_are_valid(name: str) -> None:
     cfg = config_from_dict(dict(doc.vision))
     with VisionWorker(cfg, lambda d: None) as w:
         assert (w.mono is not None) == (cfg.mode == "moving_mono")
+
+
+def test_scene_centroid_is_the_outline_area_centroid() -> None:
+    from sarmesh.vision.scene import SceneObject
+
+    flat = (math.pi, 0.0)
+    for kind in ("square", "hexagon", "disc", "cross"):  # point-symmetric: the centroid is the origin
+        o = SceneObject(kind, (3.0, -2.0, 0.0), 0.8, spin_rad=0.4, tilt_rad=flat)
+        assert np.allclose(o.centroid_m(), o.centre_m, atol=1e-9)
+    ell = SceneObject("ell", (3.0, -2.0, 0.0), 0.8, spin_rad=0.4, tilt_rad=flat)
+    c = ell.centroid_m()
+    assert abs(c[2]) < 1e-9 and np.linalg.norm(c[:2] - np.array([3.0, -2.0])) > 0.05
+    # The mean of a dense fill of the outline agrees (rasterised on a 1 mm grid in the ground plane).
+    import cv2
+
+    v = ell.vertices_m()[:, :2]
+    lo = v.min(0)
+    mask = np.zeros((3000, 3000), np.uint8)
+    cv2.fillPoly(mask, [np.round((v - lo) * 1000).astype(np.int32)], 1)
+    ys, xs = np.nonzero(mask)
+    assert np.allclose(np.array([xs.mean(), ys.mean()]) / 1000 + lo, c[:2], atol=0.003)
