@@ -14,11 +14,12 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
+import numpy.typing as npt
 from scipy.optimize import linear_sum_assignment
 
 from sarmesh.vision._types import F64Array
 from sarmesh.vision.calibration import StereoCalibration
-from sarmesh.vision.turning_function import TurningFunction, curve_minima, distance_curves
+from sarmesh.vision.turning_function import TurningFunction, curve_candidates, distance_curves
 
 if TYPE_CHECKING:
     from sarmesh.vision.rig_geometry import RigGeometry
@@ -101,15 +102,72 @@ def match_objects_with_curves(
     max_distance: float = 0.6,
     rig: RigGeometry | None = None,
 ) -> tuple[list[ObjectMatch], F64Array]:
-    """:func:`match_objects`, plus each match's turning distance curve D(t) (K, N) for the vertex pairing.
+    """:func:`match_objects`, plus each match's turning distance curve D(t) (K, N) for the vertex pairing."""
+    n, m = len(left_patterns), len(right_patterns)
+    if n == 0 or m == 0:
+        n_samples = len(left_patterns[0].samples) if n else 0
+        return [], np.zeros((0, n_samples))
+    got = match_samples(
+        calib, np.stack([p.samples for p in left_patterns]), np.stack([p.samples for p in right_patterns]),
+        left_centroids, right_centroids,
+        epipolar_tol_px=epipolar_tol_px, depth_range_m=depth_range_m, max_distance=max_distance, rig=rig,
+    )  # fmt: skip
+    return got.as_list(), got.curves
+
+
+@dataclass(frozen=True)
+class SampleMatches:
+    """The matches of :func:`match_samples` as arrays (K,) in match order: left and right object index,
+    turning distance, start shift, turn offset, and D(t) (K, N); and every match's start-shift
+    candidates (C,) (see :func:`~sarmesh.vision.turning_function.curve_candidates`): the match they
+    belong to (non-decreasing), their shift and turn offset."""
+
+    left: npt.NDArray[np.int64]
+    right: npt.NDArray[np.int64]
+    distance: F64Array
+    shift: F64Array
+    offset: F64Array
+    curves: F64Array
+    cand_match: npt.NDArray[np.int64]
+    cand_shift: F64Array
+    cand_offset: F64Array
+
+    def __len__(self) -> int:
+        return len(self.left)
+
+    def as_list(self) -> list[ObjectMatch]:
+        """The same matches as :class:`ObjectMatch` values."""
+        cols = (self.left.tolist(), self.right.tolist(), self.distance.tolist(), self.shift.tolist())
+        return [ObjectMatch(*row) for row in zip(*cols, self.offset.tolist(), strict=True)]
+
+
+def match_samples(
+    calib: StereoCalibration,
+    left_samples: F64Array,
+    right_samples: F64Array,
+    left_centroids: F64Array,
+    right_centroids: F64Array,
+    *,
+    epipolar_tol_px: float = 4.0,
+    depth_range_m: tuple[float, float] = (0.2, 50.0),
+    max_distance: float = 0.6,
+    rig: RigGeometry | None = None,
+    left_spectra: npt.NDArray[np.complex128] | None = None,
+    right_spectra: npt.NDArray[np.complex128] | None = None,
+) -> SampleMatches:
+    """:func:`match_objects_with_curves` on the patterns' sample rows (n, N) and (m, N), as arrays.
 
     Geometry gates first: shapes are compared only for the (few) combinations whose centroids are
     epipolar-consistent and triangulate within the depth range, which is the same matching as
-    scoring every combination and masking afterwards.
+    scoring every combination and masking afterwards. ``*_spectra`` are the rows' ``np.fft.rfft``
+    when the caller has them already.
     """
-    n, m = len(left_patterns), len(right_patterns)
-    n_samples = len(left_patterns[0].samples) if n else 0
-    none: tuple[list[ObjectMatch], F64Array] = ([], np.zeros((0, n_samples)))
+    n, m = len(left_samples), len(right_samples)
+    n_samples = left_samples.shape[1] if n else right_samples.shape[1] if m else 0
+    e64 = np.zeros(0, np.int64)
+    none = SampleMatches(
+        e64, e64, np.zeros(0), np.zeros(0), np.zeros(0), np.zeros((0, n_samples)), e64, np.zeros(0), np.zeros(0)
+    )
     if n == 0 or m == 0:
         return none
     if rig is not None:
@@ -125,27 +183,34 @@ def match_objects_with_curves(
         depth = pair_depths(calib, left_centroids, right_centroids)[ii, jj]
     with np.errstate(invalid="ignore"):
         near = (depth >= depth_range_m[0]) & (depth <= depth_range_m[1])
-    ii, jj = ii[near], jj[near]
-    if len(ii) == 0:
-        return none
-    A = np.stack([left_patterns[i].samples for i in ii.tolist()])
-    B = np.stack([right_patterns[j].samples for j in jj.tolist()])
-    curves = distance_curves(A, B)
-    dist, shift = curve_minima(curves)
+    if not near.all():
+        ii, jj = ii[near], jj[near]
+        if len(ii) == 0:
+            return none
+    A, B = left_samples[ii], right_samples[jj]
+    fa = None if left_spectra is None else left_spectra[ii]
+    fb = None if right_spectra is None else right_spectra[jj]
+    curves = distance_curves(A, B, fa, fb)
+    cands = curve_candidates(curves)
+    dist, shift = cands.distance[cands.best], cands.shift[cands.best]
     offset = A.mean(1) - B.mean(1)
     good = dist <= max_distance
     if not good.any():
         return none
-    ii, jj, dist, shift, offset, curves = ii[good], jj[good], dist[good], shift[good], offset[good], curves[good]
     big = 1e6
     cost = np.full((n, m), big)
-    cost[ii, jj] = dist + 0.05 * (epi[ii, jj] / epipolar_tol_px) ** 2
+    cost[ii[good], jj[good]] = dist[good] + 0.05 * (epi[ii[good], jj[good]] / epipolar_tol_px) ** 2
     rows, cols = linear_sum_assignment(cost)
     slot = np.full((n, m), -1, np.int64)
-    slot[ii, jj] = np.arange(len(ii))
+    slot[ii[good], jj[good]] = np.nonzero(good)[0]
     picked = slot[rows, cols]
     picked = picked[picked >= 0]
-    matches = [
-        ObjectMatch(int(ii[c]), int(jj[c]), float(dist[c]), float(shift[c]), float(offset[c])) for c in picked.tolist()
-    ]
-    return matches, curves[picked]
+    # Candidates of the picked pairs, renumbered in match order (picked rises, so they stay sorted).
+    renumber = np.full(len(ii), -1, np.int64)
+    renumber[picked] = np.arange(len(picked))
+    owner = renumber[cands.pair]
+    sel = owner >= 0
+    return SampleMatches(
+        ii[picked], jj[picked], dist[picked], shift[picked], offset[picked], curves[picked],
+        owner[sel], cands.shift[sel], offset[cands.pair[sel]],
+    )  # fmt: skip

@@ -81,6 +81,9 @@ class RigGeometry:
             cov[c + 5] = np.outer(r3, r3).ravel()
         self._tri = tri
         self._cov = cov
+        self._R_both_T = np.ascontiguousarray(np.vstack([v.R for v in self.views]).T)  # (3, 6)
+        self._t_both = np.concatenate([v.t.reshape(3) for v in self.views])
+        self._f2 = np.array([[v.fx**2, v.fy**2] for v in self.views])  # (view, axis)
 
     def epipolar_all(self, uv_left: F64Array, uv_right: F64Array) -> F64Array:
         """Distance (px) of every right point to every left point's epipolar line, (n, m)."""
@@ -125,18 +128,18 @@ class RigGeometry:
 
     def covariance(self, points_m: F64Array, sigma_px: float) -> F64Array:
         """First-order covariances (N, 3, 3) (m²), as :func:`~sarmesh.vision.triangulation.covariance`."""
-        X = points_m
-        feats = np.empty((len(X), 12))
-        for v, view in enumerate(self.views):
-            c = X @ view.R.T + view.t
-            z = c[:, 2]
-            if np.any(z <= 0):
-                raise VisionError("cannot compute covariance for a point behind a camera")
-            x, y = c[:, 0] / z, c[:, 1] / z
-            wx, wy = (view.fx / z) ** 2, (view.fy / z) ** 2
-            o = 6 * v
-            feats[:, o], feats[:, o + 1], feats[:, o + 2] = wx, wx * x, wx * x * x
-            feats[:, o + 3], feats[:, o + 4], feats[:, o + 5] = wy, wy * y, wy * y * y
-        JtJ = (feats @ self._cov).reshape(-1, 3, 3)
+        n = len(points_m)
+        cam = (points_m @ self._R_both_T + self._t_both).reshape(n, 2, 3)  # both views' camera coordinates
+        z = cam[:, :, 2:]
+        if np.any(z <= 0):
+            raise VisionError("cannot compute covariance for a point behind a camera")
+        q = cam[:, :, :2] / z  # (n, view, axis): x, y normalised
+        # Features (n, view, axis, power): w, w·q, w·q² with w = (f/z)² per view and axis.
+        feats = np.empty((n, 2, 2, 3))
+        np.divide(self._f2, z * z, out=feats[..., 0])
+        np.multiply(feats[..., 0], q, out=feats[..., 1])
+        np.multiply(feats[..., 1], q, out=feats[..., 2])
+        JtJ = (feats.reshape(n, 12) @ self._cov).reshape(-1, 3, 3)
         inv, det = _adjugate_inverse(JtJ)
-        return np.asarray(inv * (sigma_px**2 / det)[:, None, None], np.float64)
+        inv *= (sigma_px**2 / det)[:, None, None]
+        return np.asarray(inv, np.float64)

@@ -11,8 +11,8 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
-import cv2
 import numpy as np
 import numpy.typing as npt
 
@@ -22,16 +22,17 @@ from sarmesh.vision.binarization import Binarizer
 from sarmesh.vision.border_following import find_borders
 from sarmesh.vision.calibration import StereoCalibration
 from sarmesh.vision.image_checks import check_image, check_pair
-from sarmesh.vision.object_matching import ObjectMatch, match_objects_with_curves
+from sarmesh.vision.object_matching import SampleMatches, match_samples
 from sarmesh.vision.rig_geometry import RigGeometry
 from sarmesh.vision.turning_function import (
+    N_SAMPLES,
+    FlatTurning,
     TurningFunction,
-    candidates_from_curves,
+    turning_flat,
     turning_function,
-    turning_functions_flat,
 )
 from sarmesh.vision.vertex_pairing import pair_vertices_flat
-from sarmesh.vision.wide_hull import PolygonalBorder, polygonize_borders_flat
+from sarmesh.vision.wide_hull import FlatBorders, FlatPolygons, PolygonalBorder, polygonize_flat
 
 #: Stage names in the order of the paper's Table 1.
 STAGES = (
@@ -62,16 +63,66 @@ class StereoConfig:
 
 @dataclass(frozen=True)
 class ImageObjects:
-    """The objects of one image: polygons, patterns, centroids (n, 2) px, areas (n,) px², boxes (n, 4)."""
+    """The objects of one image: centroids (n, 2) px, areas (n,) px², boxes (n, 4) (x, y, w, h), and
+    their polygons and patterns, kept as flat arrays (the per-object views are built on first use).
 
-    polygons: list[PolygonalBorder]
-    patterns: list[TurningFunction]
+    Flat layout: object k's border is ``border_points[border_starts[k]:][:border_lengths[k]]``; its
+    polygon vertices are rows ``vertex_starts[k]:][:vertex_counts[k]`` of ``vertex_index``,
+    ``vertices`` and ``refined``; its pattern's vertices are rows ``pattern_starts[k]:][:pattern_counts[k]]``
+    of ``lam``, ``kappa``, ``pattern_uv`` (the refined vertices the pattern was computed from) and
+    ``pattern_ids`` (their indices into the polygon; None: all of them), its samples row k of
+    ``samples`` (n, N) and their ``np.fft.rfft`` row k of ``spectra``.
+    """
+
     centroids: F64Array
     areas: F64Array
     boxes: npt.NDArray[np.int64]
+    border_points: I32Array
+    border_starts: npt.NDArray[np.int64]
+    border_lengths: npt.NDArray[np.int64]
+    vertex_index: npt.NDArray[np.int64]
+    vertices: F64Array
+    refined: F64Array
+    vertex_starts: npt.NDArray[np.int64]
+    vertex_counts: npt.NDArray[np.int64]
+    lam: F64Array
+    kappa: F64Array
+    pattern_uv: F64Array
+    pattern_starts: npt.NDArray[np.int64]
+    pattern_counts: npt.NDArray[np.int64]
+    pattern_ids: npt.NDArray[np.int64] | None
+    samples: F64Array
+    spectra: npt.NDArray[np.complex128]
+    perimeters: F64Array
 
     def __len__(self) -> int:
-        return len(self.polygons)
+        return len(self.centroids)
+
+    @cached_property
+    def polygons(self) -> list[PolygonalBorder]:
+        """Each object's border and polygon."""
+        out = []
+        for bs, bn, vs, vn in zip(
+            self.border_starts.tolist(), self.border_lengths.tolist(),
+            self.vertex_starts.tolist(), self.vertex_counts.tolist(), strict=True,
+        ):  # fmt: skip
+            v = slice(vs, vs + vn)
+            border = self.border_points[bs : bs + bn]
+            out.append(PolygonalBorder(border, self.vertex_index[v], self.vertices[v], self.refined[v]))
+        return out
+
+    @cached_property
+    def patterns(self) -> list[TurningFunction]:
+        """Each object's curvature pattern."""
+        out = []
+        per = self.perimeters.tolist()
+        ids = self.pattern_ids
+        if ids is None:
+            ids = np.arange(len(self.lam)) - np.repeat(self.pattern_starts, self.pattern_counts)
+        for k, (s, c) in enumerate(zip(self.pattern_starts.tolist(), self.pattern_counts.tolist(), strict=True)):
+            v = slice(s, s + c)
+            out.append(TurningFunction(self.lam[v], self.kappa[v], self.samples[k], per[k], ids[v]))
+        return out
 
 
 @dataclass(frozen=True)
@@ -102,32 +153,27 @@ class StereoResult:
 @dataclass(frozen=True)
 class _Knots:
     """Closed polygons on one axis for :func:`_along`: polygon k's vertex at arc length λ sits at k + λ,
-    its first vertex again just below k + 1. ``vertices`` (V, 2) and ``starts`` (K,) are the polygons
-    concatenated."""
+    its first vertex again just below k + 1."""
 
     x: F64Array
     u: F64Array
     v: F64Array
-    vertices: F64Array
-    starts: npt.NDArray[np.int64]
 
     @staticmethod
-    def of(polygons: Sequence[F64Array], lams: Sequence[F64Array]) -> _Knots:
-        k = len(polygons)
-        counts = np.fromiter((len(p) for p in polygons), np.int64, k)
-        verts = np.concatenate(polygons)
+    def of(verts: F64Array, lam: F64Array, counts: npt.NDArray[np.int64]) -> _Knots:
+        k = len(counts)
         ends = np.cumsum(counts)
         starts = ends - counts
         owner = np.repeat(np.arange(k), counts)
         pos = np.arange(len(verts)) + owner
         x = np.empty(len(verts) + k)
         uv = np.empty((len(verts) + k, 2))
-        x[pos] = np.concatenate(lams) + owner
+        x[pos] = lam + owner
         uv[pos] = verts
         closing = ends + np.arange(k)
         x[closing] = (1.0 - 1e-12) + np.arange(k)
         uv[closing] = verts[starts]
-        return _Knots(x, uv[:, 0].copy(), uv[:, 1].copy(), verts, starts)
+        return _Knots(x, uv[:, 0].copy(), uv[:, 1].copy())
 
 
 def _along(knots: _Knots, at: F64Array) -> F64Array:
@@ -137,30 +183,66 @@ def _along(knots: _Knots, at: F64Array) -> F64Array:
     return out
 
 
-def _pattern_vertices(poly: PolygonalBorder, pattern: TurningFunction) -> F64Array:
-    """The refined polygon vertices the pattern was computed from (degenerate edges dropped)."""
-    if len(pattern.vertex_ids) == len(poly.refined):
-        return poly.refined
-    return poly.refined[pattern.vertex_ids]
+def _ranges(starts: npt.NDArray[np.int64], counts: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
+    """The indices starts[0] .. starts[0]+counts[0]-1, starts[1] .., concatenated."""
+    ends = np.cumsum(counts)
+    return np.asarray(np.arange(int(ends[-1]) if len(ends) else 0) + np.repeat(starts - (ends - counts), counts))
+
+
+@dataclass(frozen=True)
+class _Found:
+    """One image's outer borders straight from border following, its mask shape and ROI offset."""
+
+    borders: list[I32Array]
+    shape: tuple[int, int]
+    offset: tuple[int, int] | None
 
 
 @dataclass(frozen=True)
 class _Segmented:
-    """One image after binarization and border following: whole objects' borders and their statistics."""
+    """Several images' whole objects after border following: borders (one array each, image by image,
+    and all concatenated in ``points`` with ``lengths``), ``per_image`` border counts, and each
+    object's statistics."""
 
     borders: list[I32Array]
+    points: I32Array
+    lengths: npt.NDArray[np.int64]
+    per_image: npt.NDArray[np.int64]
     areas: F64Array
     centroids: F64Array
-    mins: npt.NDArray[np.int32]
-    maxs: npt.NDArray[np.int32]
+    mins: npt.NDArray[np.int64]
+    maxs: npt.NDArray[np.int64]
 
 
-def _no_objects() -> _Segmented:
-    return _Segmented([], np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2), np.int32), np.zeros((0, 2), np.int32))
+def _border_stats(points: I32Array, lengths: npt.NDArray[np.int64]) -> tuple[F64Array, F64Array, I32Array, I32Array]:
+    """Area (px², as ``cv2.moments`` of the chain), centroid (x, y), and bounding box min and max corners
+    of each closed chain in ``points``, from one pass over all of them (Green's theorem)."""
+    ends = np.cumsum(lengths)
+    starts = ends - lengths
+    p = points.astype(np.int64)
+    nxt = np.empty_like(p)
+    nxt[:-1] = p[1:]
+    nxt[ends - 1] = p[starts]
+    cross = p[:, 0] * nxt[:, 1] - nxt[:, 0] * p[:, 1]
+    terms = np.empty((len(p), 3), np.int64)
+    terms[:, 0] = cross
+    np.multiply(p[:, 0] + nxt[:, 0], cross, out=terms[:, 1])
+    np.multiply(p[:, 1] + nxt[:, 1], cross, out=terms[:, 2])
+    sums = np.add.reduceat(terms, starts, axis=0).astype(np.float64)  # exact: integers far below 2^53
+    area2 = sums[:, 0]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        centroids = sums[:, 1:] / (3.0 * area2[:, None])
+    return np.abs(area2) * 0.5, centroids, np.minimum.reduceat(points, starts), np.maximum.reduceat(points, starts)
 
 
-def _empty_objects() -> ImageObjects:
-    return ImageObjects([], [], np.zeros((0, 2)), np.zeros(0), np.zeros((0, 4), np.int64))
+def _empty_objects(n_samples: int = N_SAMPLES) -> ImageObjects:
+    e64 = np.zeros(0, np.int64)
+    z2 = np.zeros((0, 2))
+    return ImageObjects(
+        np.zeros((0, 2)), np.zeros(0), np.zeros((0, 4), np.int64), np.zeros((0, 2), np.int32), e64, e64,
+        e64, z2, z2, e64, e64, np.zeros(0), np.zeros(0), z2, e64, e64, None,
+        np.zeros((0, n_samples)), np.zeros((0, n_samples // 2 + 1), np.complex128), np.zeros(0),
+    )  # fmt: skip
 
 
 class StereoPipeline:
@@ -171,7 +253,7 @@ class StereoPipeline:
         self.binarizer = binarizer
         self.config = config or StereoConfig()
         self.rig = RigGeometry(calib)
-        self._masks: dict[int, U8Array] = {}
+        self._masks: dict[tuple[int, ...], U8Array] = {}
 
     # -- one image ------------------------------------------------------------------------------
 
@@ -179,101 +261,201 @@ class StereoPipeline:
         self, image: AnyArray, *, roi: Roi | None = None, side: int = 0, timings: dict[str, float] | None = None
     ) -> ImageObjects:
         """Binarize, follow borders, polygonize and compute patterns for one image (or its ``roi``)."""
-        seg = self._segment(image, roi, side, timings)
+        name = "left" if side == 0 else "right"
+        found = self._segment(image, roi, name, timings)
         t0 = time.perf_counter()
-        (out,) = self._shapes([seg])
+        seg = self._objects([found])
+        t1 = time.perf_counter()
+        (out,) = self._shapes(seg)
         if timings is not None:
-            timings[f"patterns_{'left' if side == 0 else 'right'}"] = time.perf_counter() - t0
+            timings[f"borders_{name}"] += t1 - t0
+            timings[f"patterns_{name}"] = time.perf_counter() - t1
         return out
 
-    def _segment(self, image: AnyArray, roi: Roi | None, side: int, timings: dict[str, float] | None) -> _Segmented:
-        """Binarize and follow the borders of one image; keep whole objects of at least ``min_area_px``."""
-        cfg = self.config
+    def _segment(self, image: AnyArray, roi: Roi | None, name: str, timings: dict[str, float] | None) -> _Found:
+        """Binarize one image (or its ``roi``) and follow its outer borders."""
         image = check_image(image, channels=(1, 3))
         h, w = image.shape[:2]
-        x0, y0 = 0, 0
+        offset = None
         if roi is not None:
             x0, y0, rw, rh = (max(0, int(v)) for v in roi)
             x1, y1 = min(w, x0 + rw), min(h, y0 + rh)
             if x1 - x0 < 3 or y1 - y0 < 3:
-                return _no_objects()
+                if timings is not None:
+                    timings[f"segment_{name}"] = timings[f"borders_{name}"] = 0.0
+                return _Found([], (3, 3), None)
             image = image[y0:y1, x0:x1]
+            offset = (x0, y0)
         t0 = time.perf_counter()
-        mask = self._mask_buffer(side, image.shape[:2])
+        mask = self._mask_buffer(image.shape[:2])
         mask = self.binarizer(image, out=mask)
         t1 = time.perf_counter()
         borders = find_borders(mask, nested=False)
-        seg = _no_objects()
-        hh, ww = mask.shape
+        if timings is not None:
+            timings[f"segment_{name}"] = t1 - t0
+            timings[f"borders_{name}"] = time.perf_counter() - t1
+        return _Found(borders, (int(mask.shape[0]), int(mask.shape[1])), offset)
+
+    def _objects(self, found: Sequence[_Found]) -> _Segmented:
+        """The borders of whole objects (not cut by the frame edge) of at least ``min_area_px``, of
+        every image in ``found``, with their statistics from one vectorised pass over all of them."""
+        cfg = self.config
         # n chain pixels enclose at most n²/(2π) px² (isoperimetric bound, steps <= √2 px): shorter
         # borders cannot reach min_area and are dropped before any per-border work.
         min_len = int(np.sqrt(2 * np.pi * cfg.min_area_px))
-        kept, stats = [], []
-        for bd in borders:
-            if len(bd) < min_len:
-                continue
-            x, y, bw, bh = cv2.boundingRect(bd)
-            # Objects cut by the frame edge look different in the two views: skip them.
-            if x <= 0 or y <= 0 or x + bw >= ww or y + bh >= hh:
-                continue
-            m = cv2.moments(bd)
-            if m["m00"] < cfg.min_area_px:
-                continue
-            kept.append(bd)
-            stats.append((m["m00"], m["m10"] / m["m00"], m["m01"] / m["m00"], x, y, x + bw - 1, y + bh - 1))
-        if kept:
-            st = np.array(stats)
-            mins = st[:, 3:5].astype(np.int32)
-            maxs = st[:, 5:7].astype(np.int32)
-            seg = _Segmented(kept, st[:, 0], st[:, 1:3], mins, maxs)
-            if roi is not None:
-                offset = np.array([x0, y0], np.int32)
-                seg = _Segmented(
-                    [b + offset for b in kept], seg.areas, seg.centroids + offset, mins + offset, maxs + offset
-                )
-        if timings is not None:
-            name = "left" if side == 0 else "right"
-            timings[f"segment_{name}"] = t1 - t0
-            timings[f"borders_{name}"] = time.perf_counter() - t1
-        return seg
+        kept = [[b for b in f.borders if len(b) >= min_len] for f in found]
+        per_image = np.fromiter((len(k) for k in kept), np.int64, len(kept))
+        borders = [b for k in kept for b in k]
+        if not borders:
+            e64 = np.zeros(0, np.int64)
+            z2 = np.zeros((0, 2), np.int64)
+            return _Segmented([], np.zeros((0, 2), np.int32), e64, per_image, np.zeros(0), np.zeros((0, 2)), z2, z2)
+        lengths = np.fromiter((len(b) for b in borders), np.int64, len(borders))
+        points = np.concatenate(borders)
+        areas, centroids, mins, maxs = _border_stats(points, lengths)
+        # Objects cut by the frame edge look different in the two views: skip them.
+        if len(found) == 1 or all(f.shape == found[0].shape for f in found):
+            hh, ww = found[0].shape
+            keep = np.asarray((mins[:, 0] > 0) & (mins[:, 1] > 0) & (maxs[:, 0] < ww - 1) & (maxs[:, 1] < hh - 1))
+        else:
+            size = np.repeat(np.array([f.shape[::-1] for f in found], np.int64), per_image, axis=0)
+            keep = np.asarray((mins > 0).all(axis=1) & (maxs < size - 1).all(axis=1))
+        np.logical_and(keep, areas >= cfg.min_area_px, out=keep)
+        if not keep.all():
+            image = np.repeat(np.arange(len(found)), per_image)
+            per_image = np.bincount(image[keep], minlength=len(found))
+            borders = [b for b, k in zip(borders, keep.tolist(), strict=True) if k]
+            points = points[np.repeat(keep, lengths)]
+            lengths, areas, centroids, mins, maxs = lengths[keep], areas[keep], centroids[keep], mins[keep], maxs[keep]
+        lo, hi = mins.astype(np.int64), maxs.astype(np.int64)
+        if any(f.offset is not None for f in found):
+            # ROI coordinates back to image coordinates.
+            offs = np.array([f.offset or (0, 0) for f in found], np.int32)
+            per_border = np.repeat(offs, per_image, axis=0)
+            borders = [b + o for b, o in zip(borders, per_border, strict=True)]
+            points = points + np.repeat(per_border, lengths, axis=0)
+            centroids = centroids + per_border
+            lo, hi = lo + per_border.astype(np.int64), hi + per_border.astype(np.int64)
+        return _Segmented(borders, points, lengths, per_image, areas, centroids, lo, hi)
 
-    def _shapes(self, segs: Sequence[_Segmented]) -> list[ImageObjects]:
-        """Polygons and patterns of the borders of several images, in one vectorised pass over all of them."""
-        all_borders = [b for s in segs for b in s.borders]
-        if not all_borders:
-            return [_empty_objects() for _ in segs]
-        layers = [k for k, s in enumerate(segs) for _ in s.borders]
-        polygons, refined, counts = polygonize_borders_flat(all_borders, self.config.eps_px, layers=layers)
-        patterns = turning_functions_flat(refined, counts)
+    def _shapes(self, seg: _Segmented) -> list[ImageObjects]:
+        """Polygons and patterns of the objects of several images, in one vectorised pass over all of them."""
+        borders = seg.borders
+        per_image = seg.per_image
+        if not borders:
+            return [_empty_objects() for _ in per_image]
+        lengths = seg.lengths
+        offsets = np.cumsum(lengths) - lengths
+        flat = FlatBorders(seg.points, offsets, lengths, np.repeat(np.arange(len(per_image)), per_image))
+        fp = polygonize_flat(flat, borders, self.config.eps_px)
+        vstarts = np.cumsum(fp.counts) - fp.counts
+        nb = len(borders)
+        three = fp.counts >= 3
+        if three.all():
+            ft = turning_flat(fp.refined, fp.counts)
+        else:
+            ft = turning_flat(fp.refined[np.repeat(three, fp.counts)], fp.counts[three])
+        if three.all() and ft.good.all():
+            # The common case: every polygon has its pattern, computed from all its refined vertices.
+            keep = np.ones(nb, np.bool_)
+            lam, kappa, pattern_uv, pcounts, ids = ft.lam, ft.kappa, fp.refined, fp.counts, None
+            samples, perimeters = ft.samples, ft.perimeter
+        else:
+            keep, lam, kappa, pattern_uv, pcounts, ids, samples, perimeters = self._patterns_slow(fp, ft, three)
+        spectra = np.fft.rfft(samples, axis=1)
+        # Split the batch by image: borders, polygons and patterns are all in image order.
         out = []
-        start = 0
-        for s in segs:
-            n = len(s.borders)
-            polys, pats = polygons[start : start + n], patterns[start : start + n]
-            start += n
-            kept_pats: list[TurningFunction] = []
-            kept = []
-            for k, (poly, pat) in enumerate(zip(polys, pats, strict=True)):
-                pattern = pat
-                if pattern is None:
-                    try:
-                        pattern = turning_function(poly.vertices)
-                    except VisionError:
-                        continue  # a sliver with fewer than three distinct vertices
-                kept_pats.append(pattern)
-                kept.append(k)
-            if not kept:
-                out.append(_empty_objects())
+        b0 = p0 = 0
+        vcum = np.concatenate([[0], np.cumsum(fp.counts)])
+        pcum = np.concatenate([[0], np.cumsum(pcounts)])
+        for nbi in per_image.tolist():
+            kb = keep[b0 : b0 + nbi]
+            nk = int(kb.sum())
+            if nk == 0:
+                out.append(_empty_objects(samples.shape[1]))
+                b0 += nbi
                 continue
-            boxes = np.hstack([s.mins, s.maxs - s.mins + 1]).astype(np.int64)
-            out.append(ImageObjects([polys[k] for k in kept], kept_pats, s.centroids[kept], s.areas[kept], boxes[kept]))
+            bsel = np.nonzero(kb)[0] + b0
+            v_lo, v_hi = int(vcum[b0]), int(vcum[b0 + nbi])
+            q_lo, q_hi = int(pcum[p0]), int(pcum[p0 + nk])
+            pt_lo = int(offsets[b0])
+            pt_hi = int(offsets[b0 + nbi - 1] + lengths[b0 + nbi - 1])
+            boxes = np.empty((nk, 4), np.int64)
+            boxes[:, :2] = seg.mins[bsel]
+            boxes[:, 2:] = seg.maxs[bsel] - boxes[:, :2] + 1
+            pstart = pcum[p0 : p0 + nk] - q_lo
+            out.append(
+                ImageObjects(
+                    seg.centroids[bsel], seg.areas[bsel], boxes,
+                    seg.points[pt_lo:pt_hi], offsets[bsel] - pt_lo, lengths[bsel],
+                    fp.index[v_lo:v_hi], fp.vertices[v_lo:v_hi], fp.refined[v_lo:v_hi],
+                    vstarts[bsel] - v_lo, fp.counts[bsel],
+                    lam[q_lo:q_hi], kappa[q_lo:q_hi], pattern_uv[q_lo:q_hi], pstart, pcounts[p0 : p0 + nk],
+                    None if ids is None else ids[q_lo:q_hi],
+                    samples[p0 : p0 + nk], spectra[p0 : p0 + nk], perimeters[p0 : p0 + nk],
+                )
+            )  # fmt: skip
+            b0 += nbi
+            p0 += nk
         return out
 
-    def _mask_buffer(self, side: int, shape: tuple[int, ...]) -> U8Array:
-        buf = self._masks.get(side)
-        if buf is None or buf.shape != shape:
+    @staticmethod
+    def _patterns_slow(
+        fp: FlatPolygons, ft: FlatTurning, three: npt.NDArray[np.bool_]
+    ) -> tuple[
+        npt.NDArray[np.bool_], F64Array, F64Array, F64Array, npt.NDArray[np.int64], npt.NDArray[np.int64],
+        F64Array, F64Array,
+    ]:  # fmt: skip
+        """Patterns when some polygons are slivers (< 3 vertices) or degenerate: those get the exact
+        per-polygon :func:`turning_function` of their refined (else pixel) vertices, or are dropped."""
+        vcum = np.concatenate([[0], np.cumsum(fp.counts)]).tolist()
+        tcum = np.concatenate([[0], np.cumsum(fp.counts[three])]).tolist()
+        keep = np.zeros(len(fp.counts), np.bool_)
+        lam, kappa, uv, counts, ids, samples, per = [], [], [], [], [], [], []
+        t = 0
+        for k, ok3 in enumerate(three.tolist()):
+            s, e = vcum[k], vcum[k + 1]
+            refined = fp.refined[s:e]
+            pattern: TurningFunction | None = None
+            if ok3:
+                if ft.good[t]:
+                    a, b = tcum[t], tcum[t + 1]
+                    pattern = TurningFunction(
+                        ft.lam[a:b], ft.kappa[a:b], ft.samples[t], float(ft.perimeter[t]), np.arange(e - s)
+                    )
+                t += 1
+            if pattern is None:
+                for verts in (refined, fp.vertices[s:e]):
+                    try:
+                        pattern = turning_function(verts)
+                        break
+                    except VisionError:
+                        continue  # a sliver with fewer than three distinct vertices, or not simple
+            if pattern is None:
+                continue
+            keep[k] = True
+            lam.append(pattern.lam)
+            kappa.append(pattern.kappa)
+            uv.append(refined[pattern.vertex_ids])
+            counts.append(len(pattern.lam))
+            ids.append(pattern.vertex_ids)
+            samples.append(pattern.samples)
+            per.append(pattern.perimeter)
+        if not counts:
+            e64 = np.zeros(0, np.int64)
+            z = np.zeros(0)
+            return keep, z, z, np.zeros((0, 2)), e64, e64, np.zeros((0, N_SAMPLES)), z
+        return (
+            keep, np.concatenate(lam), np.concatenate(kappa), np.concatenate(uv), np.asarray(counts, np.int64),
+            np.concatenate(ids), np.stack(samples), np.asarray(per),
+        )  # fmt: skip
+
+    def _mask_buffer(self, shape: tuple[int, ...]) -> U8Array:
+        # One buffer serves both images: each mask is consumed by border following before the next.
+        buf = self._masks.get(shape)
+        if buf is None:
             buf = np.empty(shape, np.uint8)
-            self._masks[side] = buf
+            self._masks[shape] = buf
         return buf
 
     # -- the pair -------------------------------------------------------------------------------
@@ -289,36 +471,41 @@ class StereoPipeline:
                 f"{self.calib.left.width}x{self.calib.left.height}"
             )
         timings: dict[str, float] = {}
-        sa = self._segment(left, roi_left, 0, timings)
-        sb = self._segment(right, roi_right, 1, timings)
+        fa = self._segment(left, roi_left, "left", timings)
+        fb = self._segment(right, roi_right, "right", timings)
         t0 = time.perf_counter()
-        a, b = self._shapes([sa, sb])
-        t_shapes = time.perf_counter() - t0
-        # Both images' patterns come from one batch; each side is charged by its share of border pixels.
-        na = sum(len(x) for x in sa.borders)
-        nb = sum(len(x) for x in sb.borders)
+        seg = self._objects([fa, fb])
+        t1 = time.perf_counter()
+        a, b = self._shapes(seg)
+        t2 = time.perf_counter()
+        # Both images' objects, polygons and patterns come from one batch; each side is charged by its
+        # share of border pixels.
+        na = int(seg.lengths[: seg.per_image[0]].sum())
+        nb = len(seg.points) - na
         share = na / (na + nb) if na + nb else 0.5
-        timings["patterns_left"] = t_shapes * share
-        timings["patterns_right"] = t_shapes * (1.0 - share)
+        timings["borders_left"] += (t1 - t0) * share
+        timings["borders_right"] += (t1 - t0) * (1.0 - share)
+        timings["patterns_left"] = (t2 - t1) * share
+        timings["patterns_right"] = (t2 - t1) * (1.0 - share)
         t0 = time.perf_counter()
         cfg = self.config
-        matches, curves = match_objects_with_curves(
-            self.calib, a.patterns, b.patterns, a.centroids, b.centroids,
+        matches = match_samples(
+            self.calib, a.samples, b.samples, a.centroids, b.centroids,
             epipolar_tol_px=cfg.epipolar_tol_px, depth_range_m=cfg.depth_range_m,
-            max_distance=cfg.max_shape_distance, rig=self.rig,
+            max_distance=cfg.max_shape_distance, rig=self.rig, left_spectra=a.spectra, right_spectra=b.spectra,
         )  # fmt: skip
         t1 = time.perf_counter()
         objects: list[StereoObject] = []
         t2 = t3 = t1
-        if matches:
-            paired = self._pair_all(a, b, matches, curves)
+        if len(matches):
+            paired = self._pair_all(a, b, matches)
             t2 = time.perf_counter()
             objects = self._triangulate(a, b, paired)
             t3 = time.perf_counter()
         timings.update(matching=t1 - t0, pairing=t2 - t1, triangulation=t3 - t2)
         return StereoResult(a, b, objects, timings)
 
-    def _pair_all(self, a: ImageObjects, b: ImageObjects, matches: list[ObjectMatch], curves: F64Array) -> _Paired:
+    def _pair_all(self, a: ImageObjects, b: ImageObjects, matches: SampleMatches) -> _Paired:
         """Homologous vertices of every matched object, each at the start shift the geometry confirms.
 
         A symmetric shape (square, hexagon, star) has several equally good start shifts; for every
@@ -327,18 +514,21 @@ class StereoPipeline:
         epipolar lines wins. All candidates of all objects are scored in one vectorised pass.
         """
         cfg = self.config
-        pas = [a.patterns[m.left] for m in matches]
-        pbs = [b.patterns[m.right] for m in matches]
-        polys_a = [_pattern_vertices(a.polygons[m.left], p) for m, p in zip(matches, pas, strict=True)]
-        polys_b = [_pattern_vertices(b.polygons[m.right], p) for m, p in zip(matches, pbs, strict=True)]
-        k_idx, shifts, offsets = candidates_from_curves(curves, np.array([m.offset for m in matches]))
-        n_cand = np.bincount(k_idx, minlength=len(matches))
-        if n_cand.max() > 1:
+        k = len(matches)
+        count_a = a.pattern_counts[matches.left]
+        count_b = b.pattern_counts[matches.right]
+        rows_a = _ranges(a.pattern_starts[matches.left], count_a)
+        rows_b = _ranges(b.pattern_starts[matches.right], count_b)
+        lam_a, uv_all_a = a.lam[rows_a], a.pattern_uv[rows_a]
+        lam_b, uv_all_b = b.lam[rows_b], b.pattern_uv[rows_b]
+        k_idx, shifts, offsets = matches.cand_match, matches.cand_shift, matches.cand_offset
+        if len(k_idx) > k:
             # Only objects with several candidate shifts need the geometric check.
+            n_cand = np.bincount(k_idx, minlength=k)
             multi = n_cand[k_idx] > 1
             km, sm = k_idx[multi], shifts[multi]
-            ka = _Knots.of(polys_a, [p.lam for p in pas])
-            kb = _Knots.of(polys_b, [p.lam for p in pbs])
+            ka = _Knots.of(uv_all_a, lam_a, count_a)
+            kb = _Knots.of(uv_all_b, lam_b, count_b)
             n_probe = 16
             probe = np.arange(n_probe) / n_probe
             qb = (km[:, None] + probe[None, :]).reshape(-1)
@@ -348,31 +538,26 @@ class StereoPipeline:
             err = np.zeros(len(k_idx))
             err[multi] = 0.5 * (dist[:, n_probe // 2 - 1] + dist[:, n_probe // 2])
             order = np.lexsort((err, k_idx))
-            first = order[np.searchsorted(k_idx[order], np.arange(len(matches)))]
-        else:
-            first = np.arange(len(matches))  # one candidate each, in match order
-        count_a = np.fromiter((len(v) for v in polys_a), np.int64, len(polys_a))
-        count_b = np.fromiter((len(v) for v in polys_b), np.int64, len(polys_b))
+            first = order[np.searchsorted(k_idx[order], np.arange(k))]
+            shifts, offsets = shifts[first], offsets[first]
         owner, ia, jb = pair_vertices_flat(
-            np.concatenate([p.lam for p in pas]), np.concatenate([p.kappa for p in pas]), count_a,
-            np.concatenate([p.lam for p in pbs]), np.concatenate([p.kappa for p in pbs]), count_b,
-            shifts[first], offsets[first], tol_arc=cfg.tol_arc, tol_turn=cfg.tol_turn,
+            lam_a, a.kappa[rows_a], count_a, lam_b, b.kappa[rows_b], count_b,
+            shifts, offsets, tol_arc=cfg.tol_arc, tol_turn=cfg.tol_turn,
         )  # fmt: skip
         start_a = np.cumsum(count_a) - count_a
         start_b = np.cumsum(count_b) - count_b
-        uv_a = np.concatenate(polys_a)[start_a[owner] + ia]
-        uv_b = np.concatenate(polys_b)[start_b[owner] + jb]
+        uv_a = uv_all_a[start_a[owner] + ia]
+        uv_b = uv_all_b[start_b[owner] + jb]
         return _Paired(matches, owner, np.stack([ia, jb], 1), uv_a, uv_b)
 
     def _triangulate(self, a: ImageObjects, b: ImageObjects, paired: _Paired) -> list[StereoObject]:
         cfg = self.config
         matches = paired.matches
-        left = np.fromiter((m.left for m in matches), np.int64, len(matches))
-        right = np.fromiter((m.right for m in matches), np.int64, len(matches))
         nc = len(matches)
         # Centroids and vertices in one batch: the per-call overhead dominates at this size.
         both = self.rig.triangulate(
-            np.concatenate([a.centroids[left], paired.uv_a]), np.concatenate([b.centroids[right], paired.uv_b])
+            np.concatenate([a.centroids[matches.left], paired.uv_a]),
+            np.concatenate([b.centroids[matches.right], paired.uv_b]),
         )
         centres, pts = both[:nc], both[nc:]
         covs = self.rig.covariance(centres, cfg.sigma_px)
@@ -386,12 +571,11 @@ class StereoPipeline:
         pairs, uv_a, uv_b, pts = paired.pairs[good], paired.uv_a[good], paired.uv_b[good], pts[good]
         cuts = np.searchsorted(paired.owner[good], np.arange(nc + 1)).tolist()
         out = []
-        for k, m in enumerate(matches):
-            s, e = cuts[k], cuts[k + 1]
-            sl = slice(s, e)
-            out.append(
-                StereoObject(m.left, m.right, m.distance, pairs[sl], uv_a[sl], uv_b[sl], pts[sl], centres[k], covs[k])
-            )
+        for k, (i, j, d) in enumerate(
+            zip(matches.left.tolist(), matches.right.tolist(), matches.distance.tolist(), strict=True)
+        ):
+            sl = slice(cuts[k], cuts[k + 1])
+            out.append(StereoObject(i, j, d, pairs[sl], uv_a[sl], uv_b[sl], pts[sl], centres[k], covs[k]))
         return out
 
 
@@ -400,7 +584,7 @@ class _Paired:
     """Homologous vertices of all matched objects: owner (P,) = index into ``matches``, ordered by owner;
     vertex index pairs (P, 2); their pixels in each image (P, 2)."""
 
-    matches: list[ObjectMatch]
+    matches: SampleMatches
     owner: npt.NDArray[np.int64]
     pairs: npt.NDArray[np.int64]
     uv_a: F64Array

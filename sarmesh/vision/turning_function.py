@@ -158,8 +158,6 @@ def turning_functions_flat(
     ok_poly = counts >= 3
     if not ok_poly.any():
         return out
-    ends_v = np.cumsum(counts)
-    starts = ends_v - counts
     # Polygons with fewer than three vertices are left out of the batch (and stay None).
     if not ok_poly.all():
         keep = np.repeat(ok_poly, counts)
@@ -168,58 +166,108 @@ def turning_functions_flat(
         ):
             out[k] = r
         return out
-    owner = np.repeat(np.arange(len(counts)), counts)
-    nxt = np.arange(1, len(V) + 1)
-    nxt[ends_v - 1] = starts
-    prv = np.arange(-1, len(V) - 1)
-    prv[starts] = ends_v - 1
-    edges = V[nxt] - V
-    length = np.hypot(edges[:, 0], edges[:, 1])
-    degenerate = np.add.reduceat((~(length > 1e-9)).astype(np.int64), starts) > 0  # NaN counts as degenerate
-    heading = np.arctan2(edges[:, 1], edges[:, 0])
-    turn = (heading - heading[prv] + np.pi) % TWO_PI - np.pi
-    total = np.add.reduceat(turn, starts)
-    simple = np.abs(np.abs(total) - TWO_PI) < 1e-6
-    turn *= np.sign(total)[owner]
-    perimeter = np.add.reduceat(length, starts)
-    cum = np.cumsum(length) - length  # arc length before each vertex, global
-    lam = (cum - cum[starts][owner]) / np.where(perimeter > 0, perimeter, 1.0)[owner]
-    t0 = turn.copy()
-    t0[starts] = 0.0
-    ck = np.cumsum(t0)
-    kappa = ck - ck[starts][owner]
-    # Bin averages for all polygons at once: polygon k lives on [k, k+1) of one global axis, and the
-    # integral of κ keeps running across polygons so the knots stay continuous.
-    p = len(counts)
-    knot_x = np.empty(len(V) + p)
-    knot_k = np.empty(len(V) + p)
-    pos = np.arange(len(V)) + owner
-    knot_x[pos] = owner + lam
-    knot_k[pos] = kappa
-    ends = np.cumsum(counts) + np.arange(p)
-    knot_x[ends] = np.arange(p) + 1.0
-    knot_k[ends] = 0.0
-    widths = np.diff(knot_x, append=float(p))
-    integral = np.concatenate([[0.0], np.cumsum(knot_k * widths)])[:-1]
-    grid = (np.arange(p)[:, None] + np.linspace(0.0, 1.0, n_samples + 1)[None, :]).reshape(-1)
-    at = np.interp(grid, knot_x, integral).reshape(p, n_samples + 1)
-    centres = (np.arange(n_samples) + 0.5) / n_samples
-    samples = np.diff(at, axis=1) * n_samples - TWO_PI * centres[None, :]
-    good = (ok_poly & ~degenerate & simple).tolist()
+    ft = turning_flat(V, counts, n_samples)
     ids = np.arange(int(counts.max()), dtype=np.int64)
-    bounds = starts.tolist()
-    bounds.append(len(V))
-    per = perimeter.tolist()
-    for k in range(p):
+    bounds = np.concatenate([[0], np.cumsum(counts)]).tolist()
+    per = ft.perimeter.tolist()
+    for k, good in enumerate(ft.good.tolist()):
         s, e = bounds[k], bounds[k + 1]
-        if good[k]:
-            out[k] = TurningFunction(lam[s:e], kappa[s:e], samples[k], per[k], ids[: e - s])
+        if good:
+            out[k] = TurningFunction(ft.lam[s:e], ft.kappa[s:e], ft.samples[k], per[k], ids[: e - s])
         else:
             try:
                 out[k] = turning_function(V[s:e], n_samples)
             except VisionError:
                 out[k] = None
     return out
+
+
+@dataclass(frozen=True)
+class FlatTurning:
+    """Patterns of polygons given concatenated: ``lam`` and ``kappa`` (V,) per vertex, the sampled
+    periodic parts ``samples`` (P, N), ``perimeter`` (P,) and ``good`` (P,): False where a polygon has
+    a zero-length edge or is not simple (its values there are meaningless; see :func:`turning_function`)."""
+
+    lam: F64Array
+    kappa: F64Array
+    samples: F64Array
+    perimeter: F64Array
+    good: npt.NDArray[np.bool_]
+
+
+def turning_flat(V: F64Array, counts: npt.NDArray[np.int64], n_samples: int = N_SAMPLES) -> FlatTurning:
+    """The patterns of polygons given concatenated (vertices ``V`` (sum(counts), 2), every count >= 3)
+    in one vectorised pass, as flat arrays."""
+    if len(counts) == 0 or counts.min() < 3:
+        raise VisionError("turning_flat needs at least one polygon, each of >= 3 vertices")
+    p = len(counts)
+    ends_v = np.cumsum(counts)
+    starts = ends_v - counts
+    owner = np.repeat(np.arange(p), counts)
+    nxt = np.arange(1, len(V) + 1)
+    nxt[ends_v - 1] = starts
+    edges = V[nxt] - V
+    ex, ey = edges[:, 0], edges[:, 1]
+    length = np.hypot(ex, ey)
+    heading = np.arctan2(ey, ex)
+    # turn[i]: change of heading at vertex i (from edge i-1 to edge i), wrapped to [-π, π).
+    turn = np.empty_like(heading)
+    turn[1:] = heading[1:] - heading[:-1]
+    turn[starts] = heading[starts] - heading[ends_v - 1]
+    turn += np.pi
+    turn %= TWO_PI
+    turn -= np.pi
+    sums = np.add.reduceat(np.stack([length, turn, (~(length > 1e-9)).astype(np.float64)]), starts, axis=1)
+    perimeter, total = sums[0], sums[1]
+    good = (sums[2] == 0) & (np.abs(np.abs(total) - TWO_PI) < 1e-6)  # NaN counts as degenerate
+    turn *= np.sign(total)[owner]
+    cum = np.cumsum(length)
+    cum -= length  # arc length before each vertex, global
+    lam = (cum - cum[starts][owner]) / np.where(perimeter > 0, perimeter, 1.0)[owner]
+    turn[starts] = 0.0
+    ck = np.cumsum(turn)
+    kappa = ck - ck[starts][owner]
+    # Bin averages for all polygons at once: polygon k lives on [k, k+1) of one global axis, and the
+    # integral of κ keeps running across polygons so the knots stay continuous.
+    knot_x = np.empty(len(V) + p)
+    knot_k = np.empty(len(V) + p)
+    pos = np.arange(len(V)) + owner
+    knot_x[pos] = owner + lam
+    knot_k[pos] = kappa
+    ends = ends_v + np.arange(p)
+    knot_x[ends] = np.arange(1.0, p + 1.0)
+    knot_k[ends] = 0.0
+    widths = np.diff(knot_x, append=float(p))
+    integral = np.empty(len(knot_x))
+    integral[0] = 0.0
+    np.cumsum((knot_k * widths)[:-1], out=integral[1:])
+    grid = (np.arange(p)[:, None] + _unit_grid(n_samples)[None, :]).reshape(-1)
+    at = np.interp(grid, knot_x, integral).reshape(p, n_samples + 1)
+    samples = np.diff(at, axis=1)
+    samples *= n_samples
+    samples -= _ramp(n_samples)
+    return FlatTurning(lam, kappa, samples, perimeter, good)
+
+
+_GRIDS: dict[int, tuple[F64Array, F64Array]] = {}
+
+
+def _grids(n: int) -> tuple[F64Array, F64Array]:
+    got = _GRIDS.get(n)
+    if got is None:
+        got = (np.linspace(0.0, 1.0, n + 1), TWO_PI * (np.arange(n) + 0.5) / n)
+        _GRIDS[n] = got
+    return got
+
+
+def _unit_grid(n: int) -> F64Array:
+    """Bin edges 0, 1/n, ..., 1."""
+    return _grids(n)[0]
+
+
+def _ramp(n: int) -> F64Array:
+    """2π times the bin centres: the mean of 2πλ over each bin."""
+    return _grids(n)[1]
 
 
 def shift_candidates(
@@ -251,12 +299,26 @@ def shift_candidates(
     return out
 
 
-def distance_curves(A: F64Array, B: F64Array) -> F64Array:
-    """D(t) at every bin shift for the sample rows (A[k], B[k]): (K, N), one batched FFT (see module doc)."""
+def distance_curves(
+    A: F64Array,
+    B: F64Array,
+    fa: npt.NDArray[np.complex128] | None = None,
+    fb: npt.NDArray[np.complex128] | None = None,
+) -> F64Array:
+    """D(t) at every bin shift for the sample rows (A[k], B[k]): (K, N), one batched FFT (see module doc).
+
+    ``fa``/``fb`` are the rows' ``np.fft.rfft`` if the caller has them already."""
     n = A.shape[1]
-    corr = np.fft.irfft(np.fft.rfft(A, axis=1) * np.conj(np.fft.rfft(B, axis=1)), n=n, axis=1) / n
+    if fa is None:
+        fa = np.fft.rfft(A, axis=1)
+    if fb is None:
+        fb = np.fft.rfft(B, axis=1)
+    corr = np.fft.irfft(fa * np.conj(fb), n=n, axis=1)
     ma, mb = A.mean(1), B.mean(1)
-    return np.asarray(((A**2).mean(1) + (B**2).mean(1) - (ma - mb) ** 2)[:, None] - 2.0 * corr, np.float64)
+    base = (A * A).mean(1) + (B * B).mean(1) - (ma - mb) ** 2
+    corr *= -2.0 / n
+    corr += base[:, None]
+    return np.asarray(corr, np.float64)
 
 
 def curve_minima(d: F64Array) -> tuple[F64Array, F64Array]:
@@ -288,22 +350,54 @@ def candidates_from_curves(
     d: F64Array, offsets: F64Array, *, slack: float = 0.05, max_candidates: int = 8
 ) -> tuple[npt.NDArray[np.int64], F64Array, F64Array]:
     """:func:`shift_candidates_many` from precomputed D(t) rows ``d`` (K, N) and turn ``offsets`` (K,)."""
+    c = curve_candidates(d, slack=slack, max_candidates=max_candidates)
+    return c.pair, c.shift, np.asarray(offsets, np.float64)[c.pair]
+
+
+@dataclass(frozen=True)
+class CurveCandidates:
+    """Local minima of D(t) rows near each row's best (see :func:`shift_candidates`), ordered by row then
+    shift: ``pair`` (C,) the row, ``shift`` and ``distance`` (C,) refined below a bin by a parabola, and
+    ``best`` (K,) the position of each row's global minimum (the :func:`curve_minima` values)."""
+
+    pair: npt.NDArray[np.int64]
+    shift: F64Array
+    distance: F64Array
+    best: npt.NDArray[np.int64]
+
+
+def curve_candidates(d: F64Array, *, slack: float = 0.05, max_candidates: int = 8) -> CurveCandidates:
+    """The start-shift candidates of every D(t) row ``d`` (K, N) and its global minimum, in one pass."""
     n = d.shape[1]
-    ring = np.concatenate([d[:, -1:], d, d[:, :1]], axis=1)  # each row with its wrap-around neighbours
+    k_rows = len(d)
+    arg = d.argmin(axis=1)
+    ring = np.empty((k_rows, n + 2))
+    ring[:, 1:-1] = d
+    ring[:, 0] = d[:, -1]
+    ring[:, -1] = d[:, 0]  # each row with its wrap-around neighbours
     is_min = (d <= ring[:, :-2]) & (d < ring[:, 2:])
     best = np.where(is_min, d, np.inf).min(axis=1)
     is_min &= d <= (best + slack + 0.5 * best)[:, None]
     # Keep each pair's global minimum even on a perfectly flat curve.
-    is_min[np.arange(len(d)), d.argmin(axis=1)] = True
+    rows = np.arange(k_rows)
+    is_min[rows, arg] = True
     k, s = np.nonzero(is_min)
-    if np.bincount(k).max() > max_candidates:
+    if len(k) > k_rows and np.bincount(k).max() > max_candidates:
         # At most max_candidates per pair, the lowest first: rank the few minima within each pair.
         by_d = np.lexsort((d[k, s], k))
         rank = np.arange(len(by_d)) - np.searchsorted(k[by_d], k[by_d])
         keep = np.sort(by_d[rank < max_candidates])
         k, s = k[keep], s[keep]
-    dm, d0, dp = d[k, (s - 1) % n], d[k, s], d[k, (s + 1) % n]
+    flat = d.reshape(-1)
+    at = k * n + s
+    row0 = k * n
+    d0 = flat[at]
+    dm = flat[row0 + (s - 1) % n]
+    dp = flat[row0 + (s + 1) % n]
     curv = dm - 2 * d0 + dp
     frac = np.clip(np.where(curv > 1e-12, 0.5 * (dm - dp) / np.where(curv > 1e-12, curv, 1.0), 0.0), -0.5, 0.5)
+    dist = np.maximum(d0 - 0.25 * (dm - dp) * frac, 0.0)
     shift = ((s + frac) / n) % 1.0
-    return k.astype(np.int64), np.where(shift >= 1.0, 0.0, shift), np.asarray(offsets, np.float64)[k]
+    shift = np.where(shift >= 1.0, 0.0, shift)
+    first = np.searchsorted(at, rows * n + arg)
+    return CurveCandidates(k.astype(np.int64), shift, dist, first.astype(np.int64))

@@ -25,6 +25,7 @@ from __future__ import annotations
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -104,76 +105,130 @@ def polygonize_exact(border: I32Array, eps: float = 4.0) -> PolygonalBorder:
     return _finish(np.asarray(border, np.int32).reshape(-1, 2), idx, eps)
 
 
+#: Below this coordinate bound (px) every product of two run coordinates, and their sums and
+#: differences, are integers below 2^24: exact in float32 (|cross| <= 2 * 2048² < 2^24).
+_F32_EXACT_PX = 2048
+#: float32 rounding of cross² + over² (three roundings of 2^-24) stays below this relative error.
+_F32_MARGIN = 4e-7
+
+_OUTSIDE: dict[int, npt.NDArray[np.bool_]] = {}
+
+
+def _outside(max_run: int) -> npt.NDArray[np.bool_]:
+    """(W+1, W, 1) mask: run point k lies beyond candidate end w (k > w + 1 in 1-based ends)."""
+    got = _OUTSIDE.get(max_run)
+    if got is None:
+        k = np.arange(max_run + 1)
+        got = (k[:, None] > k[None, 1:])[:, :, None]
+        _OUTSIDE[max_run] = got
+    return got
+
+
 def _runs(
-    points: F64Array, offsets: I64Array, lengths: I64Array, width: float, max_run: int, which: I64Array | None = None
+    px: npt.NDArray[np.floating[Any]],
+    py: npt.NDArray[np.floating[Any]],
+    offsets: I64Array,
+    lengths: I64Array,
+    width: float,
+    max_run: int,
+    which: I64Array | None = None,
 ) -> I64Array:
-    """For every thinned point (or those in ``which``), how many points ahead (1..max_run) its run may
-    reach within ``width``.
+    """For every thinned point (x ``px``, y ``py``; or those in ``which``), how many points ahead
+    (1..max_run) its run may reach within ``width``.
 
     Works in chord-scaled units (cross and dot products with the unnormalised chord), so a point is in
     the strip when ``|cross| <= width * L`` and within ``width`` of the chord segment when
     ``cross² + overshoot² <= width² L²``. Arrays are laid out (run point, chord end, start point): numpy
-    reduces over a short leading axis many times faster than over a short trailing one.
+    reduces over a short leading axis many times faster than over a short trailing one. Integer pixel
+    coordinates make cross, dot and L² exact in float32 (half the memory traffic of float64); only the
+    squared distance is rounded, and it is compared with a margin that can only reject.
     """
-    m = len(points)
+    m = len(px)
     contour = np.repeat(np.arange(len(lengths)), lengths)
     pos = np.arange(m) - offsets[contour]
     if which is not None:
         contour, pos = contour[which], pos[which]
     clen = lengths[contour]
-    k = np.arange(max_run + 1)
-    J = offsets[contour][None, :] + (pos[None, :] + k[:, None]) % clen[None, :]
-    P = points[J]  # (W+1, m, 2)
-    x = P[:, :, 0] - P[:1, :, 0]
-    y = P[:, :, 1] - P[:1, :, 1]
+    k = np.arange(max_run + 1)[:, None]
+    J = (pos + k) % clen
+    J += offsets[contour]
+    X, Y = px[J], py[J]  # (W+1, m)
+    x = X - X[0]
+    y = Y - Y[0]
     cx, cy = x[1:], y[1:]  # chord to each candidate end (W, m)
     L2 = cx * cx + cy * cy
     # Only points 0..w+1 belong to the run ending at candidate w: zero the others (0 is inside anyway).
-    inside = (k[:, None] <= k[None, 1:])[:, :, None]  # (W+1, W, 1)
-    cross = np.where(inside, cx[None] * y[:, None] - cy[None] * x[:, None], 0.0)  # perp · L, (W+1, W, m)
-    dot = cx[None] * x[:, None] + cy[None] * y[:, None]  # along · L
-    over = np.where(inside, np.maximum(np.maximum(-dot, dot - L2[None]), 0.0), 0.0)  # overshoot · L
-    thick = cross.max(axis=0) - cross.min(axis=0)
-    far2 = (cross * cross + over * over).max(axis=0)
-    w2L2 = (width * width) * L2
-    ok = (thick * thick <= w2L2) & (far2 <= w2L2 * L2) & (L2 > 1e-18)
-    ok &= k[1:, None] < clen[None, :]
+    outside = _outside(max_run)
+    cross = cx[None] * y[:, None]
+    cross -= cy[None] * x[:, None]  # perp · L, (W+1, W, m)
+    np.copyto(cross, 0.0, where=outside)
+    dot = cx[None] * x[:, None]
+    dot += cy[None] * y[:, None]  # along · L
+    over = dot - L2[None]
+    np.maximum(over, -dot, out=over)
+    np.maximum(over, 0.0, out=over)  # overshoot · L
+    np.copyto(over, 0.0, where=outside)
+    thick = (cross.max(axis=0) - cross.min(axis=0)).astype(np.float64)
+    cross *= cross
+    over *= over
+    cross += over
+    far2 = cross.max(axis=0).astype(np.float64)
+    L2d = L2.astype(np.float64)
+    w2L2 = (width * width) * L2d
+    margin = 1.0 - _F32_MARGIN if px.dtype == np.float32 else 1.0
+    ok = (thick * thick <= w2L2) & (far2 <= (w2L2 * L2d) * margin) & (L2d > 1e-18)
+    ok &= k[1:] < clen
     ok[0] = True
     return np.asarray(np.logical_and.accumulate(ok, axis=0).sum(axis=0), np.int64)
 
 
 @dataclass(frozen=True)
-class _Flat:
-    """All borders of a batch in one array: points (N, 2) int32, per-border ``offsets`` and ``lengths``."""
+class FlatBorders:
+    """All borders of a batch in one array: points (N, 2) int32, per-border ``offsets`` and ``lengths``,
+    and optionally ``layers`` (one small int per border: which image it comes from)."""
 
     points: I32Array
     offsets: I64Array
     lengths: I64Array
+    layers: I64Array | None = None
 
     @staticmethod
-    def of(borders: Sequence[I32Array]) -> _Flat:
+    def of(borders: Sequence[I32Array], layers: I64Array | None = None) -> FlatBorders:
+        """Concatenate ``borders`` (each (N, 2) or OpenCV's (N, 1, 2) int32)."""
         lengths = np.fromiter((len(b) for b in borders), np.int64, len(borders))
         offsets = np.zeros(len(borders), np.int64)
         np.cumsum(lengths[:-1], out=offsets[1:])
-        return _Flat(np.concatenate(borders), offsets, lengths)
+        points = np.concatenate(borders).reshape(-1, 2)
+        return FlatBorders(np.asarray(points, np.int32), offsets, lengths, layers)
+
+
+@dataclass(frozen=True)
+class FlatPolygons:
+    """The polygons of a :class:`FlatBorders` batch, concatenated in border order: ``index`` (V,) of each
+    vertex into its border, ``owner`` (V,) its border, ``counts`` (B,) vertices per border, pixel
+    ``vertices`` (V, 2) and sub-pixel ``refined`` vertices (V, 2)."""
+
+    index: I64Array
+    owner: I64Array
+    counts: I64Array
+    vertices: F64Array
+    refined: F64Array
 
 
 _scratch = threading.local()
 
 
-def _index_image(h: int, w: int) -> npt.NDArray[np.int32]:
-    """A per-thread (h, w) int32 scratch image, reused between frames (never cleared: callers read
-    only pixels they have just written)."""
+def _index_buffer(size: int) -> npt.NDArray[np.int32]:
+    """A per-thread flat int32 scratch image of at least ``size`` pixels, reused between frames (never
+    cleared: callers read only pixels they have just written)."""
     buf: npt.NDArray[np.int32] | None = getattr(_scratch, "index", None)
-    if buf is None or len(buf) < h * w:
-        buf = np.empty(max(h * w, 640 * 480), np.int32)
+    if buf is None or len(buf) < size:
+        buf = np.empty(max(size, 2 * 640 * 480), np.int32)
         _scratch.index = buf
-    return buf[: h * w].reshape(h, w)
+    return buf
 
 
-def _thin_indices(
-    borders: Sequence[I32Array], flat: _Flat, delta: float, layers: I64Array | None = None
-) -> tuple[I64Array, I64Array]:
+def _thin_indices(borders: Sequence[I32Array], flat: FlatBorders, delta: float) -> tuple[I64Array, I64Array]:
     """The ``approxPolyDP`` points of every border as (border id, index into the border), sorted by
     border then index, each border's start (index 0) included.
 
@@ -186,28 +241,32 @@ def _thin_indices(
     pts = flat.points
     n = len(pts)
     xs, ys = pts[:, 0], pts[:, 1]
-    band = int(ys.max()) + 1
-    h = band
-    if layers is not None:
-        # Borders of different images may cross: each image gets its own band of rows.
-        ys = ys + np.repeat(layers * band, flat.lengths)
-        h = band * (int(layers.max()) + 1)
-    index = _index_image(h, int(xs.max()) + 1)
+    width = int(xs.max()) + 1
+    plane = (int(ys.max()) + 1) * width
+    lin = ys.astype(np.intp) * width + xs
+    layer_base = None
+    size = plane
+    if flat.layers is not None:
+        # Borders of different images may cross: each image gets its own plane of the index image.
+        layer_base = flat.layers * plane
+        lin += np.repeat(layer_base, flat.lengths)
+        size = plane * (int(flat.layers.max()) + 1)
+    index = _index_buffer(size)
     gidx = np.arange(n, dtype=np.int32)
-    index[ys, xs] = gidx
+    index[lin] = gidx
     thin = [cv2.approxPolyDP(b, delta, True) for b in borders]
     tcount = np.fromiter((len(t) for t in thin), np.int64, nb)
-    tpts = np.asarray(np.concatenate(thin).reshape(-1, 2), np.int32)
+    tpts: I32Array = np.asarray(np.concatenate(thin).reshape(-1, 2), np.int32)
     tbid = np.repeat(np.arange(nb, dtype=np.int64), tcount)
-    tx, ty = tpts[:, 0], tpts[:, 1]
-    if layers is not None:
-        ty = ty + (layers * band)[tbid]
-    local = index[ty, tx].astype(np.int64) - flat.offsets[tbid]
-    clash = index[ys, xs] != gidx
+    tlin = tpts[:, 1].astype(np.intp) * width + tpts[:, 0]
+    if layer_base is not None:
+        tlin += layer_base[tbid]
+    local = index[tlin] - flat.offsets[tbid]
+    clash = index[lin] != gidx
     if clash.any():
         # Pixels written more than once: mark them, and fix the borders whose thinned points sit there.
-        index[ys[clash], xs[clash]] = -1
-        hit = index[ty, tx] == -1
+        index[lin[clash]] = -1
+        hit = index[tlin] == -1
         for t in np.nonzero(hit)[0].tolist():
             k = int(tbid[t])
             off, ln = int(flat.offsets[k]), int(flat.lengths[k])
@@ -218,8 +277,13 @@ def _thin_indices(
             else:
                 _walk_chain(chain, tpts, tbid == k, local)  # visited twice: keep the visiting order
     stride = int(flat.lengths.max()) + 1
-    combined = np.unique(np.concatenate([tbid * stride + local, np.arange(nb, dtype=np.int64) * stride]))
-    return combined // stride, combined % stride
+    keys = np.concatenate([tbid * stride + local, np.arange(nb, dtype=np.int64) * stride])
+    keys.sort()
+    first = np.empty(len(keys), np.bool_)
+    first[0] = True
+    np.not_equal(keys[1:], keys[:-1], out=first[1:])
+    keys = keys[first]
+    return keys // stride, keys % stride
 
 
 def _walk_chain(chain: I32Array, tpts: I32Array, sel: npt.NDArray[np.bool_], local: I64Array) -> None:
@@ -261,31 +325,51 @@ def polygonize_borders_flat(
 ) -> tuple[list[PolygonalBorder], F64Array, I64Array]:
     """:func:`polygonize_borders`, plus all refined vertices concatenated (V, 2) and the count per polygon."""
     _check_eps(eps)
-    if not 0 < delta < eps:
-        raise VisionError(f"thinning tolerance delta must be in (0, eps), got {delta}")
     if not borders:
         return [], np.zeros((0, 2)), np.zeros(0, np.int64)
     borders = [np.asarray(b, np.int32).reshape(-1, 2) for b in borders]
-    flat = _Flat.of(borders)
-    nb = len(borders)
     layer_ids = None
     if layers is not None:
         layer_ids = np.asarray(layers, np.int64).reshape(-1)
         if len(layer_ids) != len(borders) or layer_ids.min() < 0:
             raise VisionError("layers must give one non-negative int per border")
-    tb, tl = _thin_indices(borders, flat, delta, layer_ids)
-    lengths = np.bincount(tb, minlength=nb).astype(np.int64)
+    fp = polygonize_flat(FlatBorders.of(borders, layer_ids), borders, eps, delta=delta, max_run=max_run)
+    out = []
+    s = 0
+    for b, e in zip(borders, np.cumsum(fp.counts).tolist(), strict=True):
+        out.append(PolygonalBorder(b, fp.index[s:e], fp.vertices[s:e], fp.refined[s:e]))
+        s = e
+    return out, fp.refined, fp.counts
+
+
+def polygonize_flat(
+    flat: FlatBorders, borders: Sequence[I32Array], eps: float = 4.0, *, delta: float = 0.7, max_run: int = 10
+) -> FlatPolygons:
+    """Wide-hull polygons of every border of ``flat`` (``borders`` are the same chains, one array each,
+    for OpenCV), as flat arrays: the allocation-light form the stereo pipeline carries along."""
+    _check_eps(eps)
+    if not 0 < delta < eps:
+        raise VisionError(f"thinning tolerance delta must be in (0, eps), got {delta}")
+    nb = len(borders)
+    if nb == 0:
+        e64 = np.zeros(0, np.int64)
+        return FlatPolygons(e64, e64.copy(), e64.copy(), np.zeros((0, 2)), np.zeros((0, 2)))
+    tb, tl = _thin_indices(borders, flat, delta)
+    lengths = np.bincount(tb, minlength=nb)
     offsets = np.zeros(nb, np.int64)
     np.cumsum(lengths[:-1], out=offsets[1:])
-    points = flat.points[flat.offsets[tb] + tl].astype(np.float64)
+    thinned = flat.points[flat.offsets[tb] + tl]
+    exact32 = int(np.abs(thinned).max()) < _F32_EXACT_PX
+    ft = np.float32 if exact32 else np.float64
+    px, py = thinned[:, 0].astype(ft), thinned[:, 1].astype(ft)
     # Runs rarely span more than a few thinned points: test short runs for all points, and the full
     # length only for the points whose short test saturated (the same answer, far smaller arrays).
     short = min(max_run, 6)
-    reach_arr = _runs(points, offsets, lengths, eps - delta, short)
+    reach_arr = _runs(px, py, offsets, lengths, eps - delta, short)
     if max_run > short:
         sat = np.nonzero(reach_arr == short)[0]
         if len(sat):
-            reach_arr[sat] = _runs(points, offsets, lengths, eps - delta, max_run, sat)
+            reach_arr[sat] = _runs(px, py, offsets, lengths, eps - delta, max_run, sat)
     reach = reach_arr.tolist()
     chosen: list[int] = []
     counts: list[int] = []
@@ -297,15 +381,11 @@ def polygonize_borders_flat(
         counts.append(len(chosen))
     vidx = tl[chosen]
     owner = tb[chosen]
-    nv = np.diff(counts, prepend=0)
-    refined = _refine_flat(flat, vidx, owner, nv, eps)
+    nv = np.asarray(counts, np.int64)
+    nv[1:] -= nv[:-1].copy()
     vertices = flat.points[flat.offsets[owner] + vidx].astype(np.float64)
-    out = []
-    s = 0
-    for b, e in zip(borders, counts, strict=True):
-        out.append(PolygonalBorder(b, vidx[s:e], vertices[s:e], refined[s:e]))
-        s = e
-    return out, refined, nv
+    refined = _refine_flat(flat, vidx, owner, nv, eps, vertices)
+    return FlatPolygons(vidx, owner, nv, vertices, refined)
 
 
 def polygonize(border: I32Array, eps: float = 4.0) -> PolygonalBorder:
@@ -329,21 +409,28 @@ def refine_vertices_many(borders: Sequence[I32Array], indices: Sequence[I64Array
     nv = np.fromiter((len(i) for i in indices), np.int64, len(indices))
     idx = np.concatenate(indices).astype(np.int64)
     owner = np.repeat(np.arange(len(borders)), nv)
-    refined = _refine_flat(_Flat.of(borders), idx, owner, nv, eps)
+    refined = _refine_flat(FlatBorders.of(borders), idx, owner, nv, eps)
     return np.split(refined, np.cumsum(nv)[:-1])
 
 
-def _refine_flat(flat: _Flat, idx: I64Array, owner: I64Array, nv: I64Array, eps: float) -> F64Array:
+def _refine_flat(
+    flat: FlatBorders, idx: I64Array, owner: I64Array, nv: I64Array, eps: float, vertices: F64Array | None = None
+) -> F64Array:
     """:func:`refine_vertices_many` on flat arrays: vertex ``idx`` (into its border) of border ``owner``,
-    ``nv`` vertices per border, grouped by border in order. Returns refined vertices (V, 2)."""
-    pts = flat.points.astype(np.float64)
-    # Per-pixel x, y, x², xy, y² (a zero row last, so a run may end at the very end): each edge's line
-    # fit needs their sums over a run of border pixels, all taken by one np.add.reduceat.
-    f = np.empty((len(pts) + 1, 5))
-    f[-1] = 0.0
-    f[:-1, :2] = pts
-    np.multiply(pts[:, :1], pts, out=f[:-1, 2:4])
-    np.multiply(pts[:, 1], pts[:, 1], out=f[:-1, 4])
+    ``nv`` vertices per border, grouped by border in order (``vertices``: their pixels, if known).
+    Returns refined vertices (V, 2)."""
+    # Per-pixel x, y, x², xy, y² (a zero column last, so a run may end at the very end): each edge's
+    # line fit needs their sums over a run of border pixels, all taken by one np.add.reduceat along
+    # contiguous rows (reducing along the long axis: many times faster than over rows of five).
+    n_pts = len(flat.points)
+    f = np.empty((5, n_pts + 1))
+    f[:, -1] = 0.0
+    x, y = f[0, :-1], f[1, :-1]
+    x[...] = flat.points[:, 0]
+    y[...] = flat.points[:, 1]
+    np.multiply(x, x, out=f[2, :-1])
+    np.multiply(x, y, out=f[3, :-1])
+    np.multiply(y, y, out=f[4, :-1])
     voff = np.zeros(len(nv), np.int64)
     np.cumsum(nv[:-1], out=voff[1:])
     vo = voff[owner]
@@ -372,11 +459,12 @@ def _refine_flat(flat: _Flat, idx: I64Array, owner: I64Array, nv: I64Array, eps:
     cuts[:, 1] = boff + np.minimum(b, n)
     cuts[:, 2] = boff
     cuts[:, 3] = boff + np.where(wrap, b - n, 0)
-    sums = np.add.reduceat(f, cuts.reshape(-1), axis=0).reshape(-1, 4, 5)
-    s = sums[:, 0] + np.where(wrap[:, None], sums[:, 2], 0.0)
-    s /= np.where(fit_ok, cnt, 1)[:, None]
-    mx, my = s[:, 0], s[:, 1]
-    angle = 0.5 * np.arctan2(2 * (s[:, 3] - mx * my), (s[:, 2] - mx * mx) - (s[:, 4] - my * my))
+    sums = np.add.reduceat(f, cuts.reshape(-1), axis=1).reshape(5, -1, 4)
+    s = sums[:, :, 0] + np.where(wrap, sums[:, :, 2], 0.0)
+    s /= np.where(fit_ok, cnt, 1)
+    mx, my = s[0], s[1]
+    sxx, sxy, syy = s[2], s[3], s[4]
+    angle = 0.5 * np.arctan2(2 * (sxy - mx * my), (sxx - mx * mx) - (syy - my * my))
     dx, dy = np.cos(angle), np.sin(angle)
     # Edge k runs from vertex k to k+1; vertex k is where edge k-1 meets edge k.
     pdx, pdy, pmx, pmy = dx[prv], dy[prv], mx[prv], my[prv]
@@ -384,7 +472,7 @@ def _refine_flat(flat: _Flat, idx: I64Array, owner: I64Array, nv: I64Array, eps:
     det_safe = np.where(np.abs(det) > 1e-9, det, 1.0)
     t = ((my - pmy) * dx - (mx - pmx) * dy) / det_safe
     ix, iy = pmx + t * pdx, pmy + t * pdy
-    gidx = pts[boff + idx]
+    gidx = np.asarray(flat.points[boff + idx], np.float64) if vertices is None else vertices.copy()
     good = fit_ok & fit_ok[prv] & (np.abs(det) > np.sin(np.deg2rad(15.0)))
     good &= (ix - gidx[:, 0]) ** 2 + (iy - gidx[:, 1]) ** 2 <= 4 * eps * eps
     refined: F64Array = gidx

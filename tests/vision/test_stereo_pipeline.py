@@ -124,3 +124,38 @@ def test_blank_and_single_channel_frames_give_empty_results(rig: StereoCalibrati
     assert res.objects[0].centroid_m[2] == pytest.approx(554.0 * 0.23 / 40, rel=0.01)
     # An object in one image only is not matched.
     assert pipe.process(grey, _GOOD[:, :, 0].copy()).objects == []
+
+
+def test_flat_image_objects_match_the_per_object_functions(rig: StereoCalibration) -> None:
+    from sarmesh.vision.turning_function import turning_functions
+    from sarmesh.vision.wide_hull import polygonize_borders
+
+    objs = random_scene(7, seed=5)
+    a = StereoPipeline(rig, GlobalThreshold(128, invert=True)).describe(render(rig.left, objs).image)
+    polys = polygonize_borders([p.border for p in a.polygons], 4.0)
+    pats = turning_functions([p.refined for p in polys])
+    assert len(a) == len(a.polygons) == len(a.patterns) == len(polys) >= 5
+    for got, want, pat, want_pat in zip(a.polygons, polys, a.patterns, pats, strict=True):
+        assert np.array_equal(got.vertex_index, want.vertex_index)
+        assert np.allclose(got.refined, want.refined)
+        assert want_pat is not None
+        assert np.allclose(pat.kappa, want_pat.kappa) and np.allclose(pat.samples, want_pat.samples)
+    for k, p in enumerate(a.polygons):
+        x, y, w, h = a.boxes[k]
+        assert (p.border.min(0) == (x, y)).all() and (p.border.max(0) == (x + w - 1, y + h - 1)).all()
+
+
+def test_objects_cut_by_the_frame_edge_or_too_small_are_dropped(rig: StereoCalibration) -> None:
+    pipe = StereoPipeline(rig, GlobalThreshold(128, invert=True))
+    left = np.full((480, 640), 235, np.uint8)
+    left[100:140, 100:160] = 20  # whole
+    left[300:340, 0:50] = 20  # cut by the left edge
+    left[400:404, 300:310] = 20  # 40 px², below min_area
+    right = np.full((480, 640), 235, np.uint8)
+    right[100:140, 60:120] = 20
+    right[300:340, 0:10] = 20
+    res = pipe.process(left, right)
+    assert len(res.left) == len(res.right) == 1
+    assert len(res.objects) == 1
+    assert res.left.areas[0] == pytest.approx(39 * 59)  # the chain through the pixel centres
+    assert np.allclose(res.left.centroids[0], (129.5, 119.5))

@@ -84,3 +84,14 @@ def test_batched_images_with_crossing_borders_give_the_same_polygons() -> None:
             assert max_border_distance(q) <= 4.0 + 1e-9
     with pytest.raises(VisionError):
         polygonize_borders(ba + bb, 4.0, layers=[0])
+
+
+def test_far_coordinates_take_the_float64_path_and_give_the_same_polygons() -> None:
+    # Run tests use exact float32 arithmetic only for coordinates below 2048 px; beyond it float64.
+    borders = _scene_borders(3)
+    near = polygonize_borders(borders, 4.0)
+    far = polygonize_borders([b + np.int32(3000) for b in borders], 4.0)
+    for p, q in zip(near, far, strict=True):
+        assert np.array_equal(p.vertex_index, q.vertex_index)
+        assert np.allclose(p.refined + 3000.0, q.refined)
+        assert max_border_distance(q) <= 4.0 + 1e-9
