@@ -26,6 +26,7 @@ _EXTENSIONS = (
     ("sim", "sarmesh.agents.drone.cli"),
     ("", "sarmesh.ncc.cli"),
     ("", "sarmesh.ncc.service_cli"),
+    ("", "sarmesh.security.cli"),
 )
 
 
