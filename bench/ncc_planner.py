@@ -108,6 +108,20 @@ def timing() -> None:
             f"planner time {n}x{n}, {k} robots: median {med * 1000:.0f} ms (max {max(ts) * 1000:.0f} ms), "
             f"ratio to budget {budget * 1000:.0f} ms = {med / budget:.2f}"
         )
+    # Crowded starts are the planner's slow case (Voronoi seeds that close cannot balance): 8 robots within a
+    # 3 x 3 patch, in a corner and in the middle, half of them twice as fast.
+    ts = []
+    for seed in range(2):
+        mission = mission_from_grid("t", blocks(200, 0.17, seed), 1.0)
+        at = (0, 0) if seed == 0 else (100, 100)
+        robots = [PlannerRobot(f"r{i}", "ground", (at[0] + i // 3, at[1] + i % 3), 1.0 + i % 2, 1.0) for i in range(8)]
+        t0 = time.perf_counter()
+        plan_coverage(mission, robots)
+        ts.append(time.perf_counter() - t0)
+    print(
+        f"planner time 200x200, 8 robots starting crowded: max {max(ts) * 1000:.0f} ms, "
+        f"ratio to budget 1000 ms = {max(ts):.2f}"
+    )
 
 
 def dropout() -> None:

@@ -1,14 +1,16 @@
 """Capability-weighted coverage planning: one connected region and one coverage walk per robot.
 
 Pipeline: platform masks → each robot's reachable piece of the map → cell classes by who can reach them →
-min-makespan shares (:mod:`coverage_shares`, ∝ speed × sweep width, capped by endurance) → additively
+min-makespan shares (:mod:`coverage_shares`, ∝ speed × sweep width, capped by endurance) → seeds (each
+robot's cell; a ring around robots that start crowded together, :mod:`crowd_seeds`) → additively
 weighted geodesic Voronoi tuned to the shares (:mod:`region_split`) → exact sizes by boundary moves
 (:mod:`region_balance`; where the free space is tree-shaped and that gets stuck, whole spanning-tree
 branches instead, :mod:`tree_partition`) → a coverage walk per region (:mod:`path_cover_walk` /
 :mod:`cover_walk`, then 2-opt / Or-opt / Lin–Kernighan-style moves on its visiting order,
 :mod:`walk_tour_search`) → one round of share correction so that walk lengths (not just region sizes)
-balance → an iterated local search on whichever walk is slowest. Re-plans after a loss also try keeping
-each survivor's leftovers (:mod:`remaining_split`, :mod:`orphan_proximity_split`).
+balance (by whole 2×2 blocks where the split is made of them) → an iterated local search on whichever walk
+is slowest. Re-plans after a loss also try keeping each survivor's leftovers (:mod:`remaining_split`,
+:mod:`orphan_proximity_split`); the local search runs after that choice, on the winner only.
 
 Units: cells and seconds. A robot's rate is ``speed_mps × sweep_width_m / cell_size_m²`` cells per second,
 its time is ``len(path) / rate`` (every visited cell, revisits and transit included). Re-planning after a
@@ -29,13 +31,14 @@ from scipy import ndimage
 from sarmesh.errors import PlanningError
 from sarmesh.ncc.cover_walk import cover_walk
 from sarmesh.ncc.coverage_shares import round_targets, solve_shares
+from sarmesh.ncc.crowd_seeds import ring_seeds
 from sarmesh.ncc.geodesic_distance import distances_from, step_distances
 from sarmesh.ncc.grid_geometry import Cell, GridGeometry
 from sarmesh.ncc.mission import PLATFORMS, MissionDefinition, Platform
 from sarmesh.ncc.orphan_proximity_split import split_orphans_by_proximity
 from sarmesh.ncc.path_cover_walk import grid_neighbours, path_cover_walk
 from sarmesh.ncc.region_balance import balance_regions, is_simple
-from sarmesh.ncc.region_split import repair_connectivity, tune_voronoi
+from sarmesh.ncc.region_split import repair_connectivity, tie_broken, tune_voronoi
 from sarmesh.ncc.remaining_split import RemainingSplit, split_remaining
 from sarmesh.ncc.tree_partition import tree_partition
 from sarmesh.ncc.walk_tour_search import shorten_walk
@@ -45,10 +48,16 @@ _BLOCK_SLACK = 0.01  # fraction of a target a whole-block split may miss it by b
 _RETRY_ERROR = 0.02  # worst share error after balancing that triggers a second split with farther seeds
 _RETRY_BLOCK_ERROR = 0.05  # same, for the whole-block split before cell-level moves
 _RETRY_SPACING = 8.0  # cells (blocks on the 2x2 grid)
+_GIVE_UP = 0.3  # worst share error of the first Voronoi split beyond which it is not balanced before a retry
 _TREE_MAX_SLACK = 0.3  # widest share window (fraction of a target) the spanning-tree split is tried with
 _TREE_SLACK_STEP = 0.004
 _NEAR_EXACT = 1.05  # path-cover walks within this factor of the region size skip the Warnsdorff alternative
 _LARGE_MAP_CELLS = 10_000  # cells to cover from which walks are searched only once (planner time)
+_SHARE_LIMIT = -0.5  # cells: a corrected split's worst |size - target| stays this far inside 2 % of the target
+# Most a target may shift (fraction) so that walk times, not sizes, balance: by whole blocks (walks stay
+# Hamiltonian) nearly the whole 2 % share tolerance; by cells (every moved cell can add revisits) less.
+_SHIFT_BLOCKS = 0.018
+_SHIFT_CELLS = 0.01
 _SEED_SPACING = 3.0  # cells; closer seeds make the Voronoi offsets too coarse to balance
 
 
@@ -129,6 +138,32 @@ class CoveragePlan:
         raise PlanningError(f"robot {robot_id!r} is not in this plan")
 
 
+@dataclass(frozen=True, eq=False)
+class _BlockSplit:
+    """A split of the 2×2-block grid: owner and keys (dist + offset) per block, block seeds, cover cells per block."""
+
+    owner: npt.NDArray[np.int32]
+    keys: npt.NDArray[np.float64]
+    seeds: tuple[Cell, ...]
+    weight: npt.NDArray[np.float64]
+    offsets: npt.NDArray[np.float64]
+    gave_up: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class _Split:
+    """One split attempt: cell owner, final seeds, keys (dist + offset), notes, the share error before cell
+    moves, the block split it came from (if any), and whether balancing was skipped as hopeless."""
+
+    owner: npt.NDArray[np.int32]
+    seeds: list[Cell]
+    keys: npt.NDArray[np.float64]
+    notes: list[str]
+    coarse_err: float
+    coarse: _BlockSplit | None
+    gave_up: bool
+
+
 def _snap(cell: Cell, mask: npt.NDArray[np.bool_], nearest: npt.NDArray[np.intp]) -> Cell:
     h, w = mask.shape
     r = min(max(cell[0], 0), h - 1)
@@ -139,11 +174,21 @@ def _snap(cell: Cell, mask: npt.NDArray[np.bool_], nearest: npt.NDArray[np.intp]
 def _spread_seeds(
     starts: Sequence[Cell], masks: Sequence[npt.NDArray[np.bool_]], spacing: float = _SEED_SPACING
 ) -> list[Cell]:
-    """Seeds for the Voronoi: each robot's cell, moved a few cells away where robots crowd together."""
-    seeds: list[Cell] = []
-    for s, mask in zip(starts, masks, strict=True):
+    """Seeds for the Voronoi: each robot's cell, or where robots crowd together a ring around the crowd
+    (:mod:`crowd_seeds`), failing that the free cell nearby farthest from the seeds placed so far."""
+    ring = ring_seeds(starts, masks, spacing)
+    for i, q in enumerate(ring):
+        if q is not None and q in ring[:i]:
+            ring[i] = None
+    seeds: list[Cell] = [q for q in ring if q is not None]
+    out: list[Cell] = []
+    for s, mask, placed in zip(starts, masks, ring, strict=True):
+        if placed is not None:
+            out.append(placed)
+            continue
         if all(math.dist(s, q) >= spacing for q in seeds):
             seeds.append(s)
+            out.append(s)
             continue
         h, w = mask.shape
         rad = max(6, int(2 * spacing))
@@ -164,7 +209,8 @@ def _spread_seeds(
             if key > best_key:
                 best, best_key = (r, c), key
         seeds.append(best)
-    return seeds
+        out.append(best)
+    return out
 
 
 def _spread_block_seeds(
@@ -195,12 +241,22 @@ def _worst_share_error(owner: npt.NDArray[np.int32], cover: npt.NDArray[np.bool_
     return max(abs(int(n) - t) / max(t, 1) for n, t in zip(sizes.tolist(), targets, strict=False))
 
 
+def _share_error(owner: npt.NDArray[np.int32], cover: npt.NDArray[np.bool_], targets: Sequence[float]) -> float:
+    """Largest |cells − target| − 2 % of the target, in cells, over the territories (≤ 0: all within 2 %)."""
+    sizes = np.bincount(owner[cover & (owner >= 0)], minlength=len(targets))
+    return max(abs(int(n) - t) - 0.02 * t for n, t in zip(sizes.tolist(), targets, strict=False))
+
+
 def _near_targets(
     owner: npt.NDArray[np.int32], cover: npt.NDArray[np.bool_], targets: Sequence[int], slack: float
 ) -> bool:
-    """Whether every territory holds its target number of cover cells within ``slack`` (fraction) or 2 cells."""
+    """Whether every territory holds its target number of cover cells within ``slack`` (fraction) or 2 cells,
+    and (small territories) within the 2 % share tolerance, 1 cell at least, less the targets' rounding."""
     sizes = np.bincount(owner[cover & (owner >= 0)], minlength=len(targets))
-    return all(abs(int(n) - t) <= max(slack * t, 2.0) for n, t in zip(sizes.tolist(), targets, strict=False))
+    return all(
+        abs(int(n) - t) <= min(max(slack * t, 2.0), max(0.02 * t, 1.0) - 0.5)
+        for n, t in zip(sizes.tolist(), targets, strict=False)
+    )
 
 
 def _trim_to_caps(
@@ -279,8 +335,10 @@ def _split_blocks(
     trav: dict[Platform, npt.NDArray[np.bool_]],
     seeds: Sequence[Cell],
     targets: Sequence[int],
-) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.float64], list[Cell]]:
-    """Voronoi + balance on the grid of 2×2 blocks, each weighted by its cover cells; also the final block seeds."""
+    give_up: float | None = None,
+) -> _BlockSplit:
+    """Voronoi + balance on the grid of 2×2 blocks, each weighted by its cover cells; without the balance
+    (``gave_up``) where the Voronoi split misses some target by more than ``give_up`` (fraction)."""
     h, w = cover.shape
     h2, w2 = (h + 1) // 2, (w + 1) // 2
 
@@ -302,11 +360,16 @@ def _split_blocks(
         for i in members:
             cm[cseeds[i]] = True
         dist[members] = distances_from(cm, [cseeds[i] for i in members])
+    dist = tie_broken(dist, cseeds)
     split = tune_voronoi(dist, ccover, targets, weights=weight)
     owner = repair_connectivity(split.owner, dist, split.offsets, cseeds)
     keys = dist + split.offsets[:, None, None]
+    sizes = np.bincount(owner[ccover & (owner >= 0)], weights=weight[ccover & (owner >= 0)], minlength=k)
+    t = np.maximum(np.asarray(targets, dtype=np.float64), 1.0)
+    if give_up is not None and float(np.max(np.abs(sizes - t) / t)) > give_up:
+        return _BlockSplit(owner, keys, tuple(cseeds), weight, split.offsets, gave_up=True)
     owner = balance_regions(owner, ccover, keys, targets, cseeds, weights=weight)
-    return owner, split.offsets, cseeds
+    return _BlockSplit(owner=owner, keys=keys, seeds=tuple(cseeds), weight=weight, offsets=split.offsets)
 
 
 def _tree_split(
@@ -373,14 +436,24 @@ def _keep_previous(
     ((platform, mask),) = trav.items()
     own = [cover & elig[i] & (previous.owner == index[r.robot_id]) for i, r in enumerate(robots)]
 
+    done: dict[tuple[bytes, Cell], list[Cell]] = {}
+
     def quick(region: npt.NDArray[np.bool_], start: Cell) -> list[Cell]:
-        return _best_walk(region, mask, start, nbrs[platform], deep=False)
+        # The cutting rounds often come back to the same region; its walk is kept.
+        key = (np.packbits(region).tobytes(), start)
+        if key not in done:
+            done[key] = _best_walk(region, mask, start, nbrs[platform], deep=False)
+        return list(done[key])
 
     def polish(path: list[Cell], region: npt.NDArray[np.bool_]) -> list[Cell]:
         return shorten_walk(path, region, mask, nbrs[platform])
 
     # Quick walks while cutting (many candidates); each survivor's final walk gets the full search once.
-    by_time = split_remaining(cover, own, starts, rates, mask, quick, polish)
+    current = {r.robot_id for r in robots}
+    lost = [rp.path for rp in previous.robots if rp.robot_id not in current]
+    # The lost robots' planned walks, one after another: what is left of them is a ready orphan walk.
+    orders = [[c for path in lost for c in path]] if lost else []
+    by_time = split_remaining(cover, own, starts, rates, mask, quick, polish, orphan_orders=orders)
     by_place = split_orphans_by_proximity(cover, own, starts, rates, mask, quick, polish)
     options = [s for s in (by_time, by_place) if s is not None]
     if not options:
@@ -466,62 +539,106 @@ def plan_coverage(
     masks = [trav[r.platform] for r in robots]
     blocks = _block_aligned(cover, masks) >= 0.9
 
-    def split(
-        spacing: float,
-    ) -> tuple[npt.NDArray[np.int32], list[Cell], npt.NDArray[np.float64], list[str], float]:
-        """Seeds, Voronoi, balance; owner, final seeds, keys, notes and the share error before cell moves."""
+    def expand(
+        coarse: _BlockSplit, seeds: list[Cell], dist: npt.NDArray[np.float64]
+    ) -> tuple[npt.NDArray[np.int32], list[Cell], npt.NDArray[np.float64]]:
+        """Cell owner of a block split; seeds re-anchored (and their distances redone) where blocks moved them."""
+        seeds = list(seeds)
+        dist = dist.copy()
+        for i, (br, bc) in enumerate(coarse.seeds):
+            if (seeds[i][0] // 2, seeds[i][1] // 2) == (br, bc):
+                continue
+            # Block balancing moved this seed; re-anchor it on a traversable cell of its new block.
+            cand = [
+                (r, c)
+                for r in (2 * br, 2 * br + 1)
+                for c in (2 * bc, 2 * bc + 1)
+                if r < grid.height and c < grid.width and masks[i][r, c]
+            ]
+            if cand:
+                seeds[i] = cand[0]
+                dist[i] = tie_broken(distances_from(masks[i], [seeds[i]]), [seeds[i]])[0]
+        owner = np.kron(coarse.owner, np.ones((2, 2), dtype=np.int32))[: grid.height, : grid.width]
+        owner = np.where(np.isfinite(dist).any(axis=0), owner, -1).astype(np.int32)
+        for i in range(k):
+            owner[(owner == i) & ~np.isfinite(dist[i])] = -1
+        return repair_connectivity(owner, dist, 2.0 * coarse.offsets, seeds), seeds, dist
+
+    def seeds_for(spacing: float) -> list[Cell]:
+        return _spread_block_seeds(starts, masks, spacing) if blocks else _spread_seeds(starts, masks, spacing)
+
+    def split(spacing: float, give_up: float | None = None) -> _Split:
+        """Seeds, Voronoi, balance. With ``give_up``, a Voronoi split that misses a target by more than that
+        fraction is returned unbalanced (balancing a hopeless split is what costs; farther seeds come next)."""
         notes: list[str] = []
-        seeds = _spread_block_seeds(starts, masks, spacing) if blocks else _spread_seeds(starts, masks, spacing)
+        seeds = seeds_for(spacing)
         dist = np.full((k, *grid.shape), np.inf)
         for p, mask in trav.items():
             members = [i for i, r in enumerate(robots) if r.platform == p]
             dist[members] = distances_from(mask, [seeds[i] for i in members])
+        dist = tie_broken(dist, seeds)
+        coarse: _BlockSplit | None = None
         if blocks:
             # Split whole 2×2 blocks first so regions are unions of whole blocks: their walks can then be
             # Hamiltonian (STC's property); the cell-level pass below only fixes the last few cells.
-            coarse_owner, coarse_offsets, cseeds = _split_blocks(cover, robots, trav, seeds, split_targets)
-            moved = [i for i, (s, b) in enumerate(zip(seeds, cseeds, strict=True)) if (s[0] // 2, s[1] // 2) != b]
-            for i in moved:
-                # Block balancing moved this seed; re-anchor it on a traversable cell of its new block.
-                br, bc = cseeds[i]
-                cand = [
-                    (r, c)
-                    for r in (2 * br, 2 * br + 1)
-                    for c in (2 * bc, 2 * bc + 1)
-                    if r < grid.height and c < grid.width and masks[i][r, c]
-                ]
-                if cand:
-                    seeds[i] = cand[0]
-                    dist[i] = distances_from(masks[i], [seeds[i]])[0]
-            owner = np.kron(coarse_owner, np.ones((2, 2), dtype=np.int32))[: grid.height, : grid.width]
-            owner = np.where(np.isfinite(dist).any(axis=0), owner, -1).astype(np.int32)
-            for i in range(k):
-                owner[(owner == i) & ~np.isfinite(dist[i])] = -1
-            offsets = 2.0 * coarse_offsets
+            coarse = _split_blocks(cover, robots, trav, seeds, split_targets, give_up)
+            owner, seeds, dist = expand(coarse, seeds, dist)
+            offsets = 2.0 * coarse.offsets
             notes.append("split on 2x2 blocks")
         else:
             vor = tune_voronoi(dist, cover, split_targets)
-            owner, offsets = vor.owner, vor.offsets
-        owner = repair_connectivity(owner, dist, offsets, seeds)
+            owner = repair_connectivity(vor.owner, dist, vor.offsets, seeds)
+            offsets = vor.offsets
         keys = dist + offsets[:, None, None]
         coarse_err = _worst_share_error(owner, cover, split_targets)
+        if (coarse is not None and coarse.gave_up) or (give_up is not None and coarse_err > give_up):
+            return _Split(owner, seeds, keys, notes, coarse_err, coarse, gave_up=True)
         if not (blocks and _near_targets(owner, cover, split_targets, _BLOCK_SLACK)):
             # Cell-level moves break whole blocks (each broken block costs revisits), so a block split already
             # near its targets is kept as it is.
             owner = balance_regions(owner, cover, keys, split_targets, seeds)
-        return owner, seeds, keys, notes, coarse_err
+        return _Split(owner, seeds, keys, notes, coarse_err, coarse, gave_up=False)
 
-    owner, seeds, keys, split_notes, coarse_err = split(_SEED_SPACING)
-    err = _worst_share_error(owner, cover, split_targets)
-    if err > _RETRY_ERROR or (blocks and coarse_err > _RETRY_BLOCK_ERROR):
-        # Balancing got stuck (typically a robot walled in by crowded neighbours), or whole-block balancing
-        # did and cell moves had to make up for it (revisits): seeds farther apart.
+    def rebalance(
+        owner: npt.NDArray[np.int32], seeds: list[Cell], coarse: _BlockSplit | None, new_targets: list[int]
+    ) -> npt.NDArray[np.int32]:
+        """The split moved to ``new_targets``; by whole blocks where it came from a block split (cell moves
+        break blocks, and every broken block costs revisits)."""
+        if coarse is None:
+            return balance_regions(owner, cover, keys, new_targets, list(seeds))
+        block_seeds = list(coarse.seeds)
+        moved = balance_regions(
+            coarse.owner, coarse.weight > 0, coarse.keys, new_targets, block_seeds, weights=coarse.weight
+        )
+        shifted = _BlockSplit(moved, coarse.keys, tuple(block_seeds), coarse.weight, coarse.offsets)
+        offsets = 2.0 * coarse.offsets[:, None, None]
+        out, out_seeds, out_dist = expand(shifted, seeds, keys - offsets)
+        if not _near_targets(out, cover, new_targets, _BLOCK_SLACK):
+            out = balance_regions(out, cover, out_dist + offsets, new_targets, out_seeds)
+        return out
+
+    first = split(_SEED_SPACING, _GIVE_UP)
+    best = first
+    err = _worst_share_error(first.owner, cover, split_targets)
+    stuck = first.gave_up or err > _RETRY_ERROR or (blocks and first.coarse_err > _RETRY_BLOCK_ERROR)
+    # Balancing got stuck (typically a robot walled in by crowded neighbours), or whole-block balancing did
+    # and cell moves had to make up for it (revisits), or the Voronoi split was hopeless (crowds): seeds
+    # farther apart, unless that changes no seed.
+    respread = stuck and seeds_for(_RETRY_SPACING) != seeds_for(_SEED_SPACING)
+    if respread:
         retry = split(_RETRY_SPACING)
-        err2 = _worst_share_error(retry[0], cover, split_targets)
-        if err2 < err or (err2 <= _RETRY_ERROR and retry[4] < coarse_err):
-            owner, seeds, keys, split_notes, _ = retry
-            err = err2
-            split_notes.append(f"seeds re-spread {_RETRY_SPACING:.0f} cells apart")
+        err2 = _worst_share_error(retry.owner, cover, split_targets)
+        if first.gave_up and err2 > _RETRY_ERROR:
+            # Farther seeds did not do it either: balance the first split after all.
+            best = split(_SEED_SPACING)
+            err = _worst_share_error(best.owner, cover, split_targets)
+        if best.gave_up or err2 < err or (err2 <= _RETRY_ERROR and retry.coarse_err < best.coarse_err):
+            best, err = retry, err2
+            retry.notes.append(f"seeds re-spread {_RETRY_SPACING:.0f} cells apart")
+    elif first.gave_up:
+        best = split(_SEED_SPACING)
+        err = _worst_share_error(best.owner, cover, split_targets)
+    owner, seeds, keys, split_notes, coarse = best.owner, best.seeds, best.keys, best.notes, best.coarse
     tree_split = False
     if err > _RETRY_ERROR and not trimming and len(trav) == 1:
         # Still off target: typical of tree-shaped free space (mazes), where every boundary cell is a cut
@@ -557,24 +674,38 @@ def plan_coverage(
     # Large maps: the correction round compares walks before the local search (most of the time there),
     # which then runs only on the walks that set the makespan.
     quick = n_cover >= _LARGE_MAP_CELLS
-    paths = walks(owner, search=not quick)
+    # Re-plans with a previous plan weigh this split against keep-your-own ones: unsearched walks will do to
+    # compare (the winner's slowest walks are searched below).
+    search = not quick and previous is None
+    paths = walks(owner, search=search)
     if balance_paths and k > 1 and not trimming and not tree_split:
         # Revisits and transit differ per region: shift targets so walk times, not sizes, balance.
         extra = np.array([len(p) - int(((owner == i) & cover).sum()) for i, p in enumerate(paths)], dtype=float)
         rate = np.asarray(rates)
         share_of_extra = rate / rate.sum() * extra.sum()
         base = np.asarray(split_targets, dtype=float)
-        corrected = np.clip(base + share_of_extra - extra, base * 0.99, base * 1.01)
+        shift = _SHIFT_BLOCKS if coarse is not None else _SHIFT_CELLS
+        corrected = np.clip(base + share_of_extra - extra, base * (1 - shift), base * (1 + shift))
         new_targets = round_targets((corrected * (base.sum() / corrected.sum())).tolist())
         if new_targets != list(split_targets):
-            owner2 = balance_regions(owner, cover, keys, new_targets, seeds)
-            paths2 = walks(owner2, search=not quick)
-            old = max(len(p) / rt for p, rt in zip(paths, rates, strict=True))
-            new = max(len(p) / rt for p, rt in zip(paths2, rates, strict=True))
-            if new < old:
-                owner, paths = owner2, paths2
+            owner2 = rebalance(owner, seeds, coarse, new_targets)
+            # Shares must stay within 2 % of the capability targets; whole-block moves can overshoot a shift.
+            if _share_error(owner2, cover, shares.targets) <= _SHARE_LIMIT:
+                paths2 = walks(owner2, search=search)
+                old = max(len(p) / rt for p, rt in zip(paths, rates, strict=True))
+                new = max(len(p) / rt for p, rt in zip(paths2, rates, strict=True))
+                if new < old:
+                    owner, paths = owner2, paths2
+    kept = _keep_previous(previous, robots, cover, elig, starts, rates, trav, nbrs, trimming)
+    if kept is not None:
+        old_t = max(len(p) / rt for p, rt in zip(paths, rates, strict=True))
+        new_t = max(len(p) / rt for p, rt in zip(kept.paths, rates, strict=True))
+        if new_t < old_t:
+            owner, paths = kept.owner, [list(p) for p in kept.paths]
+            notes.append("kept each robot's remaining cells; split the orphaned cells by remaining time")
     # Only the slowest walk sets the makespan: search it harder (large maps: at all), then whichever is
-    # slowest next, until the slowest one has been searched.
+    # slowest next, until the slowest one has been searched. Done after choosing between a fresh split and
+    # the keep-your-own one, so that only the winner pays for it.
     searched: set[int] = set()
     while True:
         slowest = max(range(k), key=lambda i: len(paths[i]) / rates[i])
@@ -588,13 +719,6 @@ def plan_coverage(
                 region, trav[r.platform], starts[slowest], nbrs[r.platform], deep=not quick, kicks=not quick
             )
             paths[slowest] = min(paths[slowest], polished, key=len)
-    kept = _keep_previous(previous, robots, cover, elig, starts, rates, trav, nbrs, trimming)
-    if kept is not None:
-        old_t = max(len(p) / rt for p, rt in zip(paths, rates, strict=True))
-        new_t = max(len(p) / rt for p, rt in zip(kept.paths, rates, strict=True))
-        if new_t < old_t:
-            owner, paths = kept.owner, [list(p) for p in kept.paths]
-            notes.append("kept each robot's remaining cells; split the orphaned cells by remaining time")
     owner_out = np.where(cover & (owner >= 0), owner, -1).astype(np.int32)
     plans = []
     for i, r in enumerate(robots):

@@ -16,6 +16,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 import numpy.typing as npt
+from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
@@ -24,7 +25,8 @@ from sarmesh.ncc.grid_geometry import Cell
 from sarmesh.ncc.region_split import tune_voronoi
 from sarmesh.ncc.remaining_split import RemainingSplit
 
-_ROUNDS = 3  # sizing rounds, each re-sized by the revisits of the last round's walks
+_TIE_WEIGHT = 0.05  # straight-line term breaking ties between step counts
+_ROUNDS = 3  # sizing rounds, each re-sized by the revisits of the best round's walks (halved after an overshoot)
 Walker = Callable[[npt.NDArray[np.bool_], Cell], list[Cell]]
 Polisher = Callable[[list[Cell], npt.NDArray[np.bool_]], list[Cell]]
 
@@ -77,6 +79,10 @@ def split_orphans_by_proximity(
         src[starts[i]] = True
         sources.append(src)
     dist = _steps_from_sets(traversable, sources)
+    # Step counts tie on whole bands of cells, so orphan counts could only jump; a small straight-line term
+    # (1-Lipschitz, like the steps) lets the offsets hit their targets.
+    for i in range(k):
+        dist[i] += _TIE_WEIGHT * ndimage.distance_transform_edt(~sources[i])
     if not np.isfinite(dist[:, pool]).any(axis=0).all():
         return None
     rate = np.asarray(rates, dtype=np.float64)
@@ -101,22 +107,30 @@ def split_orphans_by_proximity(
         paths = [walk(owner == i, starts[i]) if (owner == i).any() else [starts[i]] for i in range(k)]
         return owner, paths
 
-    best: tuple[float, npt.NDArray[np.int32], list[list[Cell]]] | None = None
+    best: tuple[float, npt.NDArray[np.int32], list[list[Cell]], npt.NDArray[np.float64]] | None = None
     extra = np.zeros(k)
+    tried: set[tuple[int, ...]] = set()
     for _ in range(_ROUNDS):
-        built = build(targets_for(extra))
+        targets = targets_for(extra)
+        if tuple(targets) in tried:
+            break
+        tried.add(tuple(targets))
+        built = build(targets)
         if built is None:
             break
         owner, paths = built
         span = max(len(p) / rt for p, rt in zip(paths, rates, strict=True))
-        if best is not None and span >= best[0]:
-            break
-        best = (span, owner, paths)
-        # Re-size with the revisits each walk actually has (transits, ragged leftovers).
-        extra = np.array([len(p) - int((owner == i).sum()) for i, p in enumerate(paths)], dtype=np.float64)
+        # The revisits each walk actually has (transits, ragged leftovers) size the next round.
+        seen = np.array([len(p) - int((owner == i).sum()) for i, p in enumerate(paths)], dtype=np.float64)
+        if best is None or span < best[0]:
+            best = (span, owner, paths, extra)
+            extra = seen
+        else:
+            # Overshot: revisits moved with the cut. Halfway between the best round's sizing and this one's.
+            extra = 0.5 * (best[3] + extra)
     if best is None:
         return None
-    _, owner, paths = best
+    _, owner, paths, _ = best
     if polish is not None:
         paths = [polish(p, owner == i) if (owner == i).any() else p for i, p in enumerate(paths)]
     return RemainingSplit(owner=owner, paths=tuple(tuple(p) for p in paths))

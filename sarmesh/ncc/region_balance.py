@@ -5,8 +5,10 @@ X's seed, and it is a *simple* cell of X: its 4-neighbours in X are connected th
 ring. Removing a simple cell cannot disconnect X (any path through it detours around the ring) and
 adding it to Y keeps Y connected (it touches Y), so connectivity holds after every move. An over-full
 territory sends cells towards the nearest under-full one through the territory adjacency graph (so a
-robot boxed in by others still gets its share); among candidates, the cell closest to flipping in the
-Voronoi sense goes first, which keeps shapes compact.
+robot boxed in by others still gets its share; the search passes through under-full territories too, and
+tries the next one when a chain moves nothing, which it then undoes); among candidates, the cell closest
+to flipping in the Voronoi sense goes first, which keeps shapes compact. A round moves up to a quarter of
+the chain's imbalance (a whole boundary layer on large maps), not a fixed batch: each round scans the grid.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from sarmesh.ncc.region_split import IntGrid
 
 # 8-neighbour ring, N, NE, E, SE, S, SW, W, NW: consecutive entries are 4-adjacent; even = 4-neighbours.
 _FOUR = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], dtype=bool)
+_LAYER = 0.25  # fraction of a chain's imbalance one round may move
 _RING = ((1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1))
 
 
@@ -56,30 +59,62 @@ def is_simple(owner: IntGrid, r: int, c: int) -> bool:
     return runs == 1
 
 
-def _boundary(
-    owner: IntGrid, cover: npt.NDArray[np.bool_], finite: npt.NDArray[np.bool_], seed_mask: npt.NDArray[np.bool_]
-) -> dict[tuple[int, int], list[tuple[int, int]]]:
-    """Candidate moves grouped by (from, to): cover cells of ``from`` 4-adjacent to ``to`` that ``to`` may take."""
-    h, w = owner.shape
-    out: dict[tuple[int, int], list[tuple[int, int]]] = {}
-    movable = cover & (owner >= 0)
-    for dr, dc in ((1, 0), (-1, 0), (0, 1), (0, -1)):
-        src = owner[max(0, -dr) : h - max(0, dr), max(0, -dc) : w - max(0, dc)]
-        # Shifted neighbour view: nbr[r, c] = owner[r + dr, c + dc].
-        nbr = owner[max(0, dr) : h + min(0, dr), max(0, dc) : w + min(0, dc)]
-        mv = movable[max(0, -dr) : h - max(0, dr), max(0, -dc) : w - max(0, dc)]
-        hit = mv & (nbr >= 0) & (nbr != src)
-        rr, cc = np.nonzero(hit)
-        if not len(rr):
-            continue
-        to = nbr[rr, cc]
-        rr = rr + max(0, -dr)
-        cc = cc + max(0, -dc)
+class _Boundary:
+    """Candidate moves grouped by (from, to): cover cells of ``from`` 4-adjacent to ``to`` that ``to`` may take,
+    each group ordered by Voronoi gap (the cells ``to`` would win with the smallest offset change first)."""
+
+    def __init__(
+        self, owner: IntGrid, cover: npt.NDArray[np.bool_], finite: npt.NDArray[np.bool_], keys: npt.NDArray[np.float64]
+    ) -> None:
+        h, w = owner.shape
+        movable = cover & (owner >= 0)
+        frm_parts, to_parts, idx_parts = [], [], []
+        flat_idx = np.arange(h * w).reshape(h, w)
+        for dr, dc in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            src = owner[max(0, -dr) : h - max(0, dr), max(0, -dc) : w - max(0, dc)]
+            # Shifted neighbour view: nbr[r, c] = owner[r + dr, c + dc].
+            nbr = owner[max(0, dr) : h + min(0, dr), max(0, dc) : w + min(0, dc)]
+            mv = movable[max(0, -dr) : h - max(0, dr), max(0, -dc) : w - max(0, dc)]
+            hit = mv & (nbr >= 0) & (nbr != src)
+            frm_parts.append(src[hit])
+            to_parts.append(nbr[hit])
+            idx_parts.append(flat_idx[max(0, -dr) : h - max(0, dr), max(0, -dc) : w - max(0, dc)][hit])
+        frm = np.concatenate(frm_parts).astype(np.int64)
+        to = np.concatenate(to_parts).astype(np.int64)
+        idx = np.concatenate(idx_parts).astype(np.int64)
+        rr, cc = np.divmod(idx, w)
         ok = finite[to, rr, cc]
-        frm = owner[rr, cc]
-        for f, t, r, c in zip(frm[ok].tolist(), to[ok].tolist(), rr[ok].tolist(), cc[ok].tolist(), strict=True):
-            out.setdefault((f, t), []).append((r, c))
-    return out
+        frm, to, idx, rr, cc = frm[ok], to[ok], idx[ok], rr[ok], cc[ok]
+        gap = keys[to, rr, cc] - keys[frm, rr, cc]
+        order = np.lexsort((idx, gap, to, frm))
+        frm, to, idx = frm[order], to[order], idx[order]
+        # A cell next to ``to`` on two sides is listed once.
+        keep = np.ones(len(idx), dtype=bool)
+        keep[1:] = (idx[1:] != idx[:-1]) | (to[1:] != to[:-1]) | (frm[1:] != frm[:-1])
+        frm, to, idx = frm[keep], to[keep], idx[keep]
+        k = keys.shape[0]
+        pair = frm * k + to
+        starts = np.flatnonzero(np.concatenate(([True], pair[1:] != pair[:-1]))) if len(pair) else np.zeros(0, int)
+        ends = np.concatenate((starts[1:], [len(pair)])) if len(pair) else np.zeros(0, int)
+        self._w = w
+        self._idx = idx
+        self._span = {
+            (int(pair[s]) // k, int(pair[s]) % k): (int(s), int(e))
+            for s, e in zip(starts.tolist(), ends.tolist(), strict=True)
+        }
+        self._lists: dict[tuple[int, int], list[tuple[int, int]]] = {}
+
+    def pairs(self) -> list[tuple[int, int]]:
+        return list(self._span)
+
+    def __getitem__(self, pair: tuple[int, int]) -> list[tuple[int, int]]:
+        out = self._lists.get(pair)
+        if out is None:
+            s, e = self._span[pair]
+            rr, cc = np.divmod(self._idx[s:e], self._w)
+            out = list(zip(rr.tolist(), cc.tolist(), strict=True))
+            self._lists[pair] = out
+        return out
 
 
 def _cut_off(owner: IntGrid, x: int, r: int, c: int, seed: Cell) -> npt.NDArray[np.bool_]:
@@ -169,19 +204,14 @@ def balance_regions(
         err = sizes - t
         if not np.any(err >= 0.5) or not np.any(err <= -0.5):
             break
-        cand = _boundary(out, cover, finite, seed_mask)
-        for (x, y), cells in cand.items():
-            # Most Voronoi-ambiguous first: the cells y would win with the smallest offset change.
-            at = np.asarray(cells)
-            gap = keys[y, at[:, 0], at[:, 1]] - keys[x, at[:, 0], at[:, 1]]
-            cells[:] = [cells[i] for i in np.argsort(gap, kind="stable").tolist()]
+        cand = _Boundary(out, cover, finite, keys)
         ok_edge: dict[tuple[int, int], bool] = {}
 
         def edge_ok(
             x: int,
             y: int,
             ok_edge: dict[tuple[int, int], bool] = ok_edge,
-            cand: dict[tuple[int, int], list[tuple[int, int]]] = cand,
+            cand: _Boundary = cand,
         ) -> bool:
             if (x, y) not in ok_edge:
                 budget = [global_checks]
@@ -189,7 +219,7 @@ def balance_regions(
             return ok_edge[(x, y)]
 
         graph: dict[int, list[int]] = {}
-        for f, to in cand:
+        for f, to in cand.pairs():
             graph.setdefault(f, []).append(to)
         moved_any = False
         for donor in np.argsort(-err).tolist():
@@ -197,41 +227,50 @@ def balance_regions(
                 break
             prev: dict[int, int] = {donor: -1}
             q: deque[int] = deque([donor])
-            goal = -1
+            goals: list[int] = []
             while q:
                 x = q.popleft()
                 if err[x] <= -0.5:
-                    goal = x
-                    break
+                    # Searched through, too: a deficit below one cell's weight must not wall off the rest.
+                    goals.append(x)
                 for y in graph.get(x, ()):
                     if y not in prev and edge_ok(x, y):
                         prev[y] = x
                         q.append(y)
-            if goal < 0:
-                continue
-            chain = [goal]
-            while prev[chain[-1]] >= 0:
-                chain.append(prev[chain[-1]])
-            chain.reverse()
-            full = float(min(err[donor], -err[goal]))
-            amount = min(full, float(batch))
-            for x, y in itertools.pairwise(chain):
-                done = 0.0
-                budget = [global_checks]
-                for r, c in cand[(x, y)]:
-                    # Move only while it brings the chain's ends closer to target (no overshoot).
-                    if 2.0 * (amount - done) <= wgt[r, c]:
-                        continue
-                    # Whole cut-off pieces may use the full imbalance, not just this round's batch.
-                    for rc in movable(x, y, r, c, full - done, budget):
-                        out[rc] = y
-                        if cover[rc]:
-                            done += float(wgt[rc])
-                amount = done
-                if amount == 0:
+            for goal in goals:
+                # Nearest under-full territory first; if nothing reaches it (its deficit is below one cell's
+                # weight, or a hop has nothing movable), the chain is undone and the next one is tried.
+                chain = [goal]
+                while prev[chain[-1]] >= 0:
+                    chain.append(prev[chain[-1]])
+                chain.reverse()
+                full = float(min(err[donor], -err[goal]))
+                # Large imbalances move a whole boundary layer per round (rounds cost a scan of the grid each).
+                amount = min(full, max(float(batch), _LAYER * full))
+                saved = (out.copy(), list(seeds), seed_mask.copy())
+                for x, y in itertools.pairwise(chain):
+                    done = 0.0
+                    budget = [global_checks]
+                    for r, c in cand[(x, y)]:
+                        # Move only while it brings the chain's ends closer to target (no overshoot).
+                        if 2.0 * (amount - done) <= wgt[r, c]:
+                            continue
+                        # Whole cut-off pieces may use the full imbalance, not just this round's batch.
+                        for rc in movable(x, y, r, c, full - done, budget):
+                            out[rc] = y
+                            if cover[rc]:
+                                done += float(wgt[rc])
+                    amount = done
+                    if amount == 0:
+                        break
+                if amount > 0:
+                    # The goal gained: the total imbalance fell by twice that (intermediates keep any excess).
+                    moved_any = True
                     break
-            if amount > 0:
-                moved_any = True
+                out[:] = saved[0]
+                seeds[:] = saved[1]
+                seed_mask[:] = saved[2]
+            if moved_any:
                 break
         if not moved_any:
             break

@@ -3,14 +3,17 @@
 Every cell goes to ``argmin_i d_i(cell) + a_i`` where ``d_i`` is the geodesic distance from robot i's seed
 through the cells robot i may traverse. With additive offsets, a cell's predecessor on its owner's
 shortest path has the same owner, so each territory is connected and contains its seed (DARP's
-multiplicative weights lack this, one reason it fails to converge). The offsets ``a`` are tuned by a
-damped per-robot step of (size error ÷ boundary band) — sizes count only the cells to cover, territories
-also hold transit cells. Diagonal steps can leave 4-connected slivers; :func:`repair_connectivity` hands
-them to a 4-adjacent territory. Exact sizes come afterwards from :mod:`sarmesh.ncc.region_balance`.
+multiplicative weights lack this, one reason it fails to converge). The offsets ``a`` are tuned by Newton
+steps on the boundary-band Laplacian, then exact per-robot moves (:func:`tune_voronoi`) — sizes count only
+the cells to cover, territories also hold transit cells. Octile distances tie on whole wedges, so callers
+add a small straight-line term first (:func:`tie_broken`). Diagonal steps and near-ties can leave
+4-connected slivers; :func:`repair_connectivity` hands them to a 4-adjacent territory. Exact sizes come
+afterwards from :mod:`sarmesh.ncc.region_balance`.
 """
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -23,6 +26,10 @@ from sarmesh.ncc.grid_geometry import Cell
 
 IntGrid = npt.NDArray[np.int32]
 _FOUR = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], dtype=bool)
+_TIE_WEIGHT = 0.05  # Euclidean term added to geodesic distances to break octile ties
+_BAND = 1.0  # key units: cells this close to flipping count as the shared boundary
+_MAX_STEP = 20.0  # key units: largest offset change of one Newton step
+_SWEEPS = 3  # exact per-robot sweeps after the Newton steps
 
 
 @dataclass(frozen=True)
@@ -48,6 +55,21 @@ def _assign(keys: npt.NDArray[np.float64]) -> tuple[IntGrid, npt.NDArray[np.floa
     return owner, margin
 
 
+def tie_broken(
+    dist: npt.NDArray[np.float64], seeds: Sequence[Cell], weight: float = _TIE_WEIGHT
+) -> npt.NDArray[np.float64]:
+    """``dist`` plus ``weight`` × the straight-line distance from each seed: octile distances tie on whole
+    wedges (every cell reached through another seed is equally far from both), which makes territory sizes
+    jump as offsets change; the small Euclidean term makes them change smoothly. A cell whose margin exceeds
+    2 × ``weight`` per step still has its shortest-path predecessor in its territory."""
+    k, h, w = dist.shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    out = dist.copy()
+    for i, (r, c) in enumerate(seeds[:k]):
+        out[i] += weight * np.hypot(yy - r, xx - c)
+    return out
+
+
 def tune_voronoi(
     dist: npt.NDArray[np.float64],
     cover: npt.NDArray[np.bool_],
@@ -60,32 +82,108 @@ def tune_voronoi(
     """Tune additive offsets until every territory holds ``targets[i]`` cover cells within ``tolerance``.
 
     ``dist`` is k × H × W (``inf`` = unreachable for that robot); ``weights`` (default 1) is what each cover
-    cell counts for. Returns the best split seen.
+    cell counts for. Newton steps first: sizes change with offsets through the territories' shared
+    boundaries (d size_i / d a_j = weight of the band where i and j are within one unit, a graph
+    Laplacian), so solving that k × k system moves all offsets at once, where a per-robot step needs many
+    rounds to pass a surplus along a chain of neighbours. Then up to ``_SWEEPS`` sweeps of exact per-robot
+    moves (each offset set so that its own territory hits its target, the others fixed). Returns the best
+    split seen (worst relative size error).
     """
     k = dist.shape[0]
     t = np.asarray(targets, dtype=np.float64)
     a = np.zeros(k) if offsets is None else np.array(offsets, dtype=np.float64)
-    best: tuple[float, IntGrid, npt.NDArray[np.float64], int] | None = None
-    cover_flat = cover.ravel()
-    wc = (np.ones(cover.shape) if weights is None else np.asarray(weights, dtype=np.float64)).ravel()[cover_flat]
-    it = 0
-    for it in range(1, max_iter + 1):
-        owner, margin = _assign(dist + a[:, None, None])
-        own = owner.ravel()[cover_flat]
-        sizes = np.bincount(own[own >= 0], weights=wc[own >= 0], minlength=k)
+    reach = cover & np.isfinite(dist).any(axis=0)
+    d = dist[:, reach]
+    n = d.shape[1]
+    wc = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64)[reach]
+    cols = np.arange(n)
+    iterations = 0
+    best: tuple[float, npt.NDArray[np.float64]] | None = None
+
+    def measure(a: npt.NDArray[np.float64]) -> tuple[float, npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        keys = d + a[:, None]
+        own = np.argmin(keys, axis=0)
+        sizes = np.bincount(own, weights=wc, minlength=k)
         err = sizes - t
-        score = float(np.max(np.abs(err) / np.maximum(t, 1.0)))
+        return float(np.max(np.abs(err) / np.maximum(t, 1.0))), err, keys
+
+    scale, last = 1.0, math.inf
+    for _ in range(max_iter):
+        iterations += 1
+        score, err, keys = measure(a)
         if best is None or score < best[0]:
-            best = (score, owner, a.copy(), it)
-        if score <= tolerance or k == 1:
+            best = (score, a.copy())
+        if score <= tolerance or k == 1 or n == 0:
             break
-        band = (margin.ravel()[cover_flat] < 1.0) & (own >= 0)
-        width = np.bincount(own[band], weights=wc[band], minlength=k)
-        step = 0.6 * err / np.maximum(width, 4.0)
-        a += np.clip(step, -4.0, 4.0)
-        a -= a.mean()
+        # Step control: an overshoot (worse than the last step) halves the step, progress lets it grow back.
+        scale = 0.5 * scale if score > last else min(1.0, 1.5 * scale)
+        last = score
+        two = np.argpartition(keys, 1, axis=0)[:2]
+        k0, k1 = keys[two[0], cols], keys[two[1], cols]
+        first = np.where(k0 <= k1, two[0], two[1])
+        second = np.where(k0 <= k1, two[1], two[0])
+        with np.errstate(invalid="ignore"):
+            band = np.isfinite(k1) & np.isfinite(k0) & (np.abs(k1 - k0) < _BAND)
+        shared = np.zeros((k, k))
+        np.add.at(shared, (first[band], second[band]), wc[band] / _BAND)
+        shared += shared.T
+        lap = np.diag(shared.sum(axis=1)) - shared
+        # A territory with no band (walled in, or empty) still gets a small step of its own.
+        lap += np.eye(k) * max(1e-3 * float(shared.sum(axis=1).max()), 1e-3)
+        step = np.linalg.solve(lap, err)
+        a += scale * np.clip(step - step.mean(), -_MAX_STEP, _MAX_STEP)
     assert best is not None
-    return VoronoiSplit(owner=best[1], offsets=best[2], iterations=it)
+    if best[0] > tolerance and k > 1 and n > 0:
+        a = best[1].copy()
+        for _ in range(_SWEEPS):
+            score, err, keys = measure(a)
+            for i in np.argsort(-np.abs(err)).tolist():
+                _exact_offset(d, keys, a, i, t[i], wc)
+            score, _, _ = measure(a)
+            if score < best[0]:
+                best = (score, a.copy())
+            if score <= tolerance:
+                break
+    a = best[1]
+    owner, _ = _assign(dist + a[:, None, None])
+    return VoronoiSplit(owner=owner, offsets=a, iterations=iterations)
+
+
+def _exact_offset(
+    d: npt.NDArray[np.float64],
+    keys: npt.NDArray[np.float64],
+    a: npt.NDArray[np.float64],
+    i: int,
+    target: float,
+    wc: npt.NDArray[np.float64],
+) -> None:
+    """Set ``a[i]`` (and row i of ``keys``) so that territory i, the other offsets fixed, is nearest ``target``."""
+    row = keys[i].copy()
+    keys[i] = np.inf
+    others = keys.min(axis=0)
+    keys[i] = row
+    with np.errstate(invalid="ignore"):
+        # Cell goes to i exactly when a[i] < flip.
+        flip = others - d[i]
+    flip[np.isnan(flip)] = -np.inf
+    sure = float(wc[np.isposinf(flip)].sum())
+    fin = np.isfinite(flip)
+    if not fin.any():
+        return
+    order = np.argsort(-flip[fin], kind="stable")
+    f = flip[fin][order]
+    cum = np.cumsum(wc[fin][order])
+    # Offsets can only fall between distinct flip values: candidate counts end at each drop.
+    ends = np.concatenate(([0], np.flatnonzero(f[:-1] > f[1:]) + 1, [len(f)]))
+    taken = np.where(ends > 0, cum[np.maximum(ends - 1, 0)], 0.0) + sure
+    j = int(ends[int(np.argmin(np.abs(taken - target)))])
+    if j == 0:
+        a[i] = float(f[0]) + 1.0
+    elif j == len(f):
+        a[i] = float(f[-1]) - 1.0
+    else:
+        a[i] = 0.5 * float(f[j - 1] + f[j])
+    keys[i] = d[i] + a[i]
 
 
 def repair_connectivity(

@@ -1,13 +1,20 @@
 from __future__ import annotations
 
+import itertools
+import math
+
 import numpy as np
 import pytest
 from scipy import ndimage
 
 from sarmesh.errors import PlanningError
 from sarmesh.ncc.coverage_planner import CoveragePlan, PlannerRobot, plan_coverage
+from sarmesh.ncc.crowd_seeds import ring_seeds
+from sarmesh.ncc.geodesic_distance import distances_from
 from sarmesh.ncc.grid_geometry import Cell
 from sarmesh.ncc.mission import MissionDefinition, mission_from_grid
+from sarmesh.ncc.region_balance import balance_regions
+from sarmesh.ncc.region_split import tie_broken, tune_voronoi
 from tests.ncc import maps
 
 FOUR = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], dtype=bool)
@@ -261,3 +268,41 @@ def test_replan_after_loss_keeping_own_cells(seed: int) -> None:
         for a, b in zip(rp.path, rp.path[1:], strict=False):
             assert abs(a[0] - b[0]) + abs(a[1] - b[1]) == 1 and trav[b]
         assert set(rp.cells) <= set(rp.path)
+
+
+def test_voronoi_offsets_balance_seeds_crowded_in_a_corner() -> None:
+    # The corner seed is boxed in by the other two: octile ties make sizes jump unless broken.
+    free = np.ones((30, 30), dtype=bool)
+    seeds: list[Cell] = [(0, 0), (0, 3), (3, 0)]
+    dist = tie_broken(distances_from(free, seeds), seeds)
+    split = tune_voronoi(dist, free, [300, 300, 300])
+    sizes = np.bincount(split.owner[free], minlength=3)
+    assert np.abs(sizes - 300).max() <= 3, sizes
+
+
+def test_crowded_starts_get_seeds_on_a_ring_around_them() -> None:
+    free = np.ones((30, 30), dtype=bool)
+    starts: list[Cell] = [(0, 0), (0, 1), (1, 0), (20, 20)]
+    seeds = ring_seeds(starts, [free] * 4, 3.0)
+    assert seeds[3] == (20, 20), "a robot starting apart keeps its own cell"
+    ring = [s for s in seeds[:3] if s is not None]
+    assert len(ring) == 3
+    for a, b in itertools.combinations(ring, 2):
+        assert math.dist(a, b) >= 3.0
+    assert all(math.dist(s, (0, 0)) >= 3.0 for s in ring), "no seed left boxed in inside the crowd"
+
+
+def test_balance_passes_through_a_territory_short_by_less_than_a_block() -> None:
+    # One row of 2×2-block weights: territory 1 lacks half a block, territory 2 one and a half. The surplus of
+    # territory 0 must travel through territory 1 (which cannot take a whole block itself).
+    owner = np.array([[0, 0, 0, 0, 0, 1, 1, 2, 2]], dtype=np.int32)
+    cover = np.ones(owner.shape, dtype=bool)
+    weights = np.full(owner.shape, 4.0)
+    seeds: list[Cell] = [(0, 0), (0, 6), (0, 8)]
+    col = np.arange(9, dtype=np.float64)
+    keys = np.stack([np.abs(col - s[1])[None, :] for s in seeds])
+    out = balance_regions(owner, cover, keys, [12, 10, 14], seeds, weights=weights)
+    sizes = [int(weights[out == i].sum()) for i in range(3)]
+    assert sizes == [16, 8, 12]
+    for i in range(3):
+        assert ndimage.label(out == i, structure=FOUR)[1] == 1

@@ -13,6 +13,7 @@ from sarmesh.ncc.geodesic_distance import step_distances
 from sarmesh.ncc.grid_geometry import Cell
 from sarmesh.ncc.orphan_proximity_split import split_orphans_by_proximity
 from sarmesh.ncc.path_cover_walk import grid_neighbours
+from sarmesh.ncc.remaining_split import split_remaining
 from sarmesh.ncc.tree_partition import tree_partition
 from sarmesh.ncc.walk_tour_search import shorten_walk
 from tests.ncc import maps
@@ -154,3 +155,38 @@ def test_orphans_go_to_the_nearer_survivor_and_times_balance(rates: tuple[float,
     # Bound: the whole area at the fleet's rate, or a survivor's own leftovers at its rate (kept by design).
     bound = max(600 / sum(rates), *(int(o.sum()) / r for o, r in zip(own, rates, strict=True)))
     assert max(times) <= 1.1 * bound
+
+
+def snake(rows: range, cols: int) -> list[Cell]:
+    """Boustrophedon over ``rows`` × ``cols``: a revisit-free walk."""
+    out: list[Cell] = []
+    for j, r in enumerate(rows):
+        out.extend((r, c) for c in (range(cols) if j % 2 == 0 else range(cols - 1, -1, -1)))
+    return out
+
+
+def test_remaining_split_cuts_a_lost_robots_walk() -> None:
+    # Survivors keep the top and bottom bands; the lost robot's planned snake over the middle band is the
+    # orphan walk, and its cut hands each survivor the half next to it.
+    free = np.ones((12, 10), dtype=bool)
+    own = [np.zeros_like(free), np.zeros_like(free)]
+    own[0][:3] = True
+    own[1][9:] = True
+    starts: list[Cell] = [(0, 0), (11, 0)]
+    nbrs = grid_neighbours(free)
+
+    def walk(reg: np.ndarray, s: Cell) -> list[Cell]:
+        return cover_walk(reg, free, s, nbrs)
+
+    lost = snake(range(3, 9), 10)
+    with_order = split_remaining(free, own, starts, (1.0, 1.0), free, walk, None, orphan_orders=[lost])
+    fresh = split_remaining(free, own, starts, (1.0, 1.0), free, walk, None)
+    assert with_order is not None and fresh is not None
+    assert np.array_equal(with_order.owner >= 0, free)
+    for i in range(2):
+        assert (with_order.owner[own[i]] == i).all(), "a survivor lost its own cells"
+        assert_walk(with_order.paths[i], starts[i], with_order.owner == i, free)
+    assert max(len(p) for p in with_order.paths) <= max(len(p) for p in fresh.paths)
+    # An order that misses orphaned cells is ignored rather than trusted.
+    partial = split_remaining(free, own, starts, (1.0, 1.0), free, walk, None, orphan_orders=[lost[:20]])
+    assert partial is not None and np.array_equal(partial.owner >= 0, free)
