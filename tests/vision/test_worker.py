@@ -16,7 +16,7 @@ from sarmesh.schemas.geometry import Pose
 from sarmesh.vision import cli
 from sarmesh.vision.calibration import StereoCalibration, save_calibration
 from sarmesh.vision.scene import random_scene, render
-from sarmesh.vision.sources import StereoFrame, open_source
+from sarmesh.vision.sources import StereoFrame, SyntheticSource, open_source
 from sarmesh.vision.worker import VisionWorker, collect, config_from_dict
 
 
@@ -48,7 +48,8 @@ def test_synthetic_worker_publishes_valid_detections_in_the_mission_frame() -> N
 def test_without_a_pose_detections_stay_in_the_camera_frame() -> None:
     got: list[Detection3D] = []
     src = open_source("synthetic://scene?objects=3&seed=1&frames=1")
-    src.pose = None  # type: ignore[attr-defined]
+    assert isinstance(src, SyntheticSource)
+    src.pose = None  # type: ignore[assignment]  # a source that has lost its pose
     w = VisionWorker(config_from_dict(_config()), got.append, source=src)
     collect(w, 1)
     w.close()
