@@ -78,20 +78,49 @@ def baseline(calib: StereoCalibration, left: np.ndarray, right: np.ndarray) -> t
 
 
 def _accuracy(
-    calib: StereoCalibration, objs: list[Any], views: tuple[Any, ...], matched: list[tuple[np.ndarray, np.ndarray]]
+    calib: StereoCalibration,
+    objs: list[Any],
+    views: tuple[Any, ...],
+    matched: list[tuple[np.ndarray, np.ndarray]],
+    by_kind: dict[str, np.ndarray] | None = None,
 ) -> tuple[int, int, int]:
-    """(correct pairs, reported pairs, true vertices of matched objects) for one frame."""
+    """(correct pairs, reported pairs, true vertices of matched objects) for one frame.
+
+    ``by_kind`` (if given) accumulates per shape kind (correct, reported, true vertices of every object
+    in the scene paired or not, and those of them recovered: within 3 px of a correct pair's left point)."""
     correct = total = possible = 0
     vl = views[0]
+    if by_kind is not None:
+        for k, obj in enumerate(objs):
+            by_kind.setdefault(obj.kind, np.zeros(4, int))[2] += len(vl.vertices_px[k])
     for ua, ub in matched:
         if len(ua) == 0:
             continue
         k = int(np.argmin([np.hypot(*(v.mean(0) - ua.mean(0))) for v in vl.vertices_px]))
         truth = transfer(ua, objs[k], calib.left, calib.right)
-        correct += int((np.hypot(*(truth - ub).T) < 1.5).sum())
+        ok = np.hypot(*(truth - ub).T) < 1.5
+        correct += int(ok.sum())
         total += len(ua)
         possible += len(vl.vertices_px[k])
+        if by_kind is not None:
+            true_v = vl.vertices_px[k]
+            near = np.hypot(*(true_v[:, None, :] - ua[ok][None, :, :]).transpose(2, 0, 1)) < 3.0
+            by_kind[objs[k].kind] += (int(ok.sum()), len(ua), 0, int(near.any(axis=1).sum()))
     return correct, total, possible
+
+
+def _split_report(name: str, by_kind: dict[str, np.ndarray]) -> None:
+    """Corner shapes (every outline vertex a corner a polygon of width ε can find) and discs (a 48-gon
+    rendering of a circle: its vertices turn by 7.5° and are no corners) apart, over every object."""
+    corner = sum((v for k, v in by_kind.items() if k != "disc"), np.zeros(4, int))
+    disc = by_kind.get("disc", np.zeros(4, int))
+    for label, a in (("corner shapes", corner), ("discs", disc)):
+        prec = a[0] / a[1] if a[1] else float("nan")
+        rec = a[3] / a[2] if a[2] else float("nan")
+        print(
+            f"    {name:<9} {label:<14}: {a[0]}/{a[1]} pairs correct (precision {prec:.1%}),"
+            f" true vertices recovered {a[3]}/{a[2]} ({rec:.1%})"
+        )
 
 
 def main() -> None:
@@ -106,12 +135,14 @@ def main() -> None:
     stages: dict[str, list[float]] = {s: [] for s in STAGES}
     acc_ours = np.zeros(3, int)
     acc_base = np.zeros(3, int)
+    kinds_ours: dict[str, np.ndarray] = {}
+    kinds_base: dict[str, np.ndarray] = {}
     for objs, views in frames:
         left, right = views[0].image, views[1].image
         res = pipe.process(left, right)
-        acc_ours += _accuracy(calib, objs, views, [(o.uv_left, o.uv_right) for o in res.objects])
+        acc_ours += _accuracy(calib, objs, views, [(o.uv_left, o.uv_right) for o in res.objects], kinds_ours)
         bres, _ = baseline(calib, left, right)
-        acc_base += _accuracy(calib, objs, views, [(a, b) for _, _, a, b in bres])
+        acc_base += _accuracy(calib, objs, views, [(a, b) for _, _, a, b in bres], kinds_base)
         for _ in range(REPEATS):
             t = time.perf_counter()
             r = pipe.process(left, right)
@@ -141,6 +172,9 @@ def main() -> None:
             f"  pairing {name:<9}: {a[0]}/{a[1]} pairs correct (precision {prec:.1%}),"
             f" recall {rec:.1%} of {a[2]} vertices"
         )
+    print("  pairing split (over every object in the scene, paired or not):")
+    _split_report("ours", kinds_ours)
+    _split_report("baseline", kinds_base)
 
 
 if __name__ == "__main__":

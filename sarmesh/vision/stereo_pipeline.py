@@ -31,7 +31,7 @@ from sarmesh.vision.turning_function import (
     turning_flat,
     turning_function,
 )
-from sarmesh.vision.vertex_pairing import pair_vertices_flat
+from sarmesh.vision.vertex_pairing import assign_greedy, vertex_candidates_flat
 from sarmesh.vision.wide_hull import FlatBorders, FlatPolygons, PolygonalBorder, polygonize_flat
 
 #: Stage names in the order of the paper's Table 1.
@@ -46,11 +46,18 @@ Roi = tuple[int, int, int, int]  # x, y, width, height (px)
 
 @dataclass(frozen=True)
 class StereoConfig:
-    """Pipeline parameters (px unless stated). Defaults are the paper's ε = 4 and 5 % tolerance."""
+    """Pipeline parameters (px unless stated). Defaults are the paper's ε = 4 and 5 % arc-length tolerance.
+
+    ``tol_turn`` (rad) is wider than the paper's ±0.05: κ at a vertex is the heading of the edge leaving
+    it, and on 640×480 renders a true vertex pair differs by up to 0.05 rad in 5 % of cases and 0.10 rad
+    in 1 % (λ: 0.004 and 0.007), so ±0.05 dropped one true pair in twenty. The stereo geometry (each
+    pair on its epipolar line within ``pair_epipolar_tol_px`` and at the object's depth within
+    ``pair_depth_tol``) then chooses among the candidates the windows allow.
+    """
 
     eps_px: float = 4.0
     tol_arc: float = 0.05
-    tol_turn: float = 0.05
+    tol_turn: float = 0.15
     min_area_px: float = 60.0
     epipolar_tol_px: float = 4.0
     pair_epipolar_tol_px: float = 1.5
@@ -512,6 +519,11 @@ class StereoPipeline:
         local minimum of D(t) (the matching's curves) near the best, 16 points spread along the right
         polygon are mapped onto the left one and the shift whose probe pairs lie closest to their
         epipolar lines wins. All candidates of all objects are scored in one vectorised pass.
+
+        At that shift, the vertex combinations within the λ and κ windows are triangulated (with the
+        centroids, in one batch) and only those on their epipolar line and at the object's depth may
+        pair, the closest to their line first; so the "pairing" stage includes the vertices'
+        triangulation and "triangulation" only the centroid covariances.
         """
         cfg = self.config
         k = len(matches)
@@ -540,35 +552,47 @@ class StereoPipeline:
             order = np.lexsort((err, k_idx))
             first = order[np.searchsorted(k_idx[order], np.arange(k))]
             shifts, offsets = shifts[first], offsets[first]
-        owner, ia, jb = pair_vertices_flat(
+        cands = vertex_candidates_flat(
             lam_a, a.kappa[rows_a], count_a, lam_b, b.kappa[rows_b], count_b,
             shifts, offsets, tol_arc=cfg.tol_arc, tol_turn=cfg.tol_turn,
         )  # fmt: skip
         start_a = np.cumsum(count_a) - count_a
         start_b = np.cumsum(count_b) - count_b
-        uv_a = uv_all_a[start_a[owner] + ia]
-        uv_b = uv_all_b[start_b[owner] + jb]
-        return _Paired(matches, owner, np.stack([ia, jb], 1), uv_a, uv_b)
+        uv_a = uv_all_a[start_a[cands.pair] + cands.ia]
+        uv_b = uv_all_b[start_b[cands.pair] + cands.jb]
+        # Centroids and candidate vertices in one batch: the per-call overhead dominates at this size.
+        nc = len(matches)
+        both = self.rig.triangulate(
+            np.concatenate([a.centroids[matches.left], uv_a]),
+            np.concatenate([b.centroids[matches.right], uv_b]),
+            strict=False,
+        )
+        centres, pts = both[:nc], both[nc:]
+        # The geometry decides among the candidates the patterns allow: a pair must lie on its epipolar
+        # line and near the object's depth (else it is a wrong vertex), and the closer to its line the
+        # better, so a wrong candidate inside the tolerance windows cannot take a vertex from the right one.
+        epi = self.rig.epipolar_paired(uv_a, uv_b)
+        owner_depth = centres[cands.pair, 2]
+        with np.errstate(invalid="ignore"):
+            near = np.abs(pts[:, 2] - owner_depth) <= cfg.pair_depth_tol * owner_depth
+        fit = (epi <= cfg.pair_epipolar_tol_px) & near
+        extra = np.where(fit, (epi / cfg.pair_epipolar_tol_px) ** 2, np.inf)
+        pick = assign_greedy(cands, extra)
+        pairs = np.stack([cands.ia[pick], cands.jb[pick]], 1)
+        return _Paired(matches, cands.pair[pick], pairs, uv_a[pick], uv_b[pick], pts[pick], centres)
 
     def _triangulate(self, a: ImageObjects, b: ImageObjects, paired: _Paired) -> list[StereoObject]:
         cfg = self.config
         matches = paired.matches
         nc = len(matches)
-        # Centroids and vertices in one batch: the per-call overhead dominates at this size.
-        both = self.rig.triangulate(
-            np.concatenate([a.centroids[matches.left], paired.uv_a]),
-            np.concatenate([b.centroids[matches.right], paired.uv_b]),
-        )
-        centres, pts = both[:nc], both[nc:]
+        centres = paired.centres
+        if not np.isfinite(centres).all():
+            raise VisionError("degenerate triangulation (rays parallel: zero baseline or points at infinity)")
         covs = self.rig.covariance(centres, cfg.sigma_px)
-        # Reject pairs off the epipolar line or far from the object's depth (a wrong vertex pairing).
-        epi = self.rig.epipolar_paired(paired.uv_a, paired.uv_b)
-        owner_depth = centres[paired.owner, 2]
-        good = (epi <= cfg.pair_epipolar_tol_px) & (np.abs(pts[:, 2] - owner_depth) <= cfg.pair_depth_tol * owner_depth)
         # Too few consistent pairs: that object's vertex pairing is not trustworthy, keep none.
-        enough = np.bincount(paired.owner[good], minlength=nc) >= cfg.min_pairs
-        good &= enough[paired.owner]
-        pairs, uv_a, uv_b, pts = paired.pairs[good], paired.uv_a[good], paired.uv_b[good], pts[good]
+        enough = np.bincount(paired.owner, minlength=nc) >= cfg.min_pairs
+        good = enough[paired.owner]
+        pairs, uv_a, uv_b, pts = paired.pairs[good], paired.uv_a[good], paired.uv_b[good], paired.points_m[good]
         cuts = np.searchsorted(paired.owner[good], np.arange(nc + 1)).tolist()
         out = []
         for k, (i, j, d) in enumerate(
@@ -582,10 +606,13 @@ class StereoPipeline:
 @dataclass(frozen=True)
 class _Paired:
     """Homologous vertices of all matched objects: owner (P,) = index into ``matches``, ordered by owner;
-    vertex index pairs (P, 2); their pixels in each image (P, 2)."""
+    vertex index pairs (P, 2); their pixels in each image (P, 2) and 3D points (P, 3) (m, left camera
+    frame); and each match's centroid triangulated (K, 3) (NaN if degenerate)."""
 
     matches: SampleMatches
     owner: npt.NDArray[np.int64]
     pairs: npt.NDArray[np.int64]
     uv_a: F64Array
     uv_b: F64Array
+    points_m: F64Array
+    centres: F64Array

@@ -270,6 +270,15 @@ def _ramp(n: int) -> F64Array:
     return _grids(n)[1]
 
 
+def _v_floor(d0: F64Array, dm: F64Array, dp: F64Array) -> F64Array:
+    """The lowest value D(t) can reach within half a bin of a sampled minimum d0 between its neighbours
+    dm and dp, if D is V-shaped there (as it is for step-like patterns, whose D(t) is piecewise linear):
+    d0 − |dm − dp| / 2. A sharp minimum falling between two bins is sampled up to half a bin's slope
+    too high, and comparing its sampled value against the best would drop it (a star's true start
+    shift was lost that way)."""
+    return np.asarray(d0 - 0.5 * np.abs(dm - dp), np.float64)
+
+
 def shift_candidates(
     a: TurningFunction, b: TurningFunction, *, slack: float = 0.05, max_candidates: int = 8
 ) -> list[tuple[float, float, float]]:
@@ -288,7 +297,8 @@ def shift_candidates(
     if len(minima) == 0:
         minima = np.array([int(d.argmin())])
     best = float(d[minima].min())
-    minima = minima[d[minima] <= best + slack + 0.5 * best]
+    low = _v_floor(d[minima], left[minima], right[minima])
+    minima = minima[low <= best + slack + 0.5 * best]
     minima = minima[np.argsort(d[minima])][:max_candidates]
     out = []
     for s in minima.tolist():
@@ -377,7 +387,7 @@ def curve_candidates(d: F64Array, *, slack: float = 0.05, max_candidates: int = 
     ring[:, -1] = d[:, 0]  # each row with its wrap-around neighbours
     is_min = (d <= ring[:, :-2]) & (d < ring[:, 2:])
     best = np.where(is_min, d, np.inf).min(axis=1)
-    is_min &= d <= (best + slack + 0.5 * best)[:, None]
+    is_min &= _v_floor(d, ring[:, :-2], ring[:, 2:]) <= (best + slack + 0.5 * best)[:, None]
     # Keep each pair's global minimum even on a perfectly flat curve.
     rows = np.arange(k_rows)
     is_min[rows, arg] = True

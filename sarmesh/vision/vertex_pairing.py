@@ -11,6 +11,7 @@ the closest (in tolerance units) wins.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
@@ -102,10 +103,51 @@ def pair_vertices_flat(
     Candidates of all pairs are tested on padded arrays; only the greedy choice among the few that
     pass the tolerance runs in Python.
     """
+    cands = vertex_candidates_flat(
+        lam_a, kappa_a, count_a, lam_b, kappa_b, count_b, shifts, offsets, tol_arc=tol_arc, tol_turn=tol_turn
+    )
+    pick = assign_greedy(cands)
+    return cands.pair[pick], cands.ia[pick], cands.jb[pick]
+
+
+@dataclass(frozen=True)
+class VertexCandidates:
+    """Vertex combinations (C,) that pass both tolerance windows, ordered by pattern pair then vertex:
+    the pair k, vertex i of a[k], vertex j of b[k], and ``score`` = (Δλ/tol_arc)² + (Δκ/tol_turn)²
+    (< 2). ``rank`` orders ties as the three-period layout of :func:`pair_vertices` does."""
+
+    pair: npt.NDArray[np.int64]
+    ia: npt.NDArray[np.int64]
+    jb: npt.NDArray[np.int64]
+    score: F64Array
+    rank: npt.NDArray[np.int64]
+    width_a: int
+    width_b: int
+
+    def __len__(self) -> int:
+        return len(self.pair)
+
+
+def vertex_candidates_flat(
+    lam_a: F64Array,
+    kappa_a: F64Array,
+    count_a: npt.NDArray[np.int64],
+    lam_b: F64Array,
+    kappa_b: F64Array,
+    count_b: npt.NDArray[np.int64],
+    shifts: Sequence[float] | F64Array,
+    offsets: Sequence[float] | F64Array,
+    *,
+    tol_arc: float = 0.05,
+    tol_turn: float = 0.05,
+) -> VertexCandidates:
+    """Every vertex combination of the pattern pairs (a[k], b[k]) (given concatenated, as in
+    :func:`pair_vertices_flat`) lying within the tolerance of each other once b[k] is moved by
+    ``shifts[k]`` and ``offsets[k]``; one numpy pass on padded arrays."""
     K = len(count_a)
+    e64 = np.zeros(0, np.int64)
     if K == 0:
-        empty = np.zeros(0, np.int64)
-        return empty, empty.copy(), empty.copy()
+        return VertexCandidates(e64, e64, e64, np.zeros(0), e64, 0, 0)
     na, nb = np.asarray(count_a, np.int64), np.asarray(count_b, np.int64)
     va, vb = int(na.max()), int(nb.max())
 
@@ -131,11 +173,23 @@ def pair_vertices_flat(
         ok = (dl < 1.0) & (dk < 1.0)
     kk, ii, c = np.nonzero(ok)
     score = dl[kk, ii, c] ** 2 + dk[kk, ii, c] ** 2
+    rank = (rep[kk, ii, c].astype(np.int64) + 1) * va + ii
+    return VertexCandidates(kk, ii, c, score, rank, va, vb)
+
+
+def assign_greedy(cands: VertexCandidates, extra: F64Array | None = None) -> npt.NDArray[np.int64]:
+    """Positions into ``cands`` of the one-to-one pairing that takes, pattern pair by pattern pair, the
+    lowest ``score + extra`` first (each vertex used at most once), ordered by pair then vertex of a.
+
+    ``extra`` (C,) adds a caller's cost (e.g. geometric) to each candidate; +inf rules one out."""
+    score = cands.score if extra is None else cands.score + extra
+    kk, ii, c = cands.pair, cands.ia, cands.jb
     # Best first; ties in the order of the three-period layout (period, then vertex of a, then of b).
-    r = (rep[kk, ii, c].astype(np.int64) + 1) * va + ii
-    ikey = kk * va + ii
-    jkey = kk * vb + c
-    order = np.lexsort((c, r, score, kk))
+    order = np.lexsort((c, cands.rank, score, kk))
+    if extra is not None:
+        order = order[np.isfinite(score[order])]
+    ikey = kk * cands.width_a + ii
+    jkey = kk * cands.width_b + c
     used_a: set[int] = set()
     used_b: set[int] = set()
     found: list[int] = []
@@ -146,5 +200,4 @@ def pair_vertices_flat(
         used_b.add(kb_)
         found.append(n)
     pick = np.asarray(found, np.int64)
-    pick = pick[np.lexsort((ii[pick], kk[pick]))]
-    return kk[pick], ii[pick], c[pick]
+    return np.asarray(pick[np.lexsort((ii[pick], kk[pick]))], np.int64)
