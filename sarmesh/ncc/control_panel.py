@@ -6,6 +6,14 @@ NCC's state thread through :meth:`NccService.call` (or the service's read-only s
 exception is the e-stop, which goes straight to the middleware's :class:`EStopBroadcaster` on the NCC's
 session, so a busy state thread can never delay it; it is recorded afterwards.
 
+Transport. With ``[panel] certificate`` + ``private_key`` (the NCC's certificate from the mission CA) the panel
+speaks HTTPS only (TLS 1.2+), marks its cookie ``Secure`` (named ``__Host-sarmesh_panel``) and sends HSTS.
+The TLS handshake runs on the connection's own thread with a deadline (``handshake_timeout_s``), never on
+the accept loop, so a client that connects and stays silent holds one thread, not the server. A failed
+handshake or a plain-HTTP request on the HTTPS port is refused, counted and logged like a bad request (the
+plain-HTTP client gets a short text saying to use ``https://``). Without a certificate it is plain HTTP,
+meant for loopback (it warns when listening anywhere else).
+
 Security. Every page and API call but the login needs an operator session: a random cookie token
 (HttpOnly, SameSite=Strict, absolute expiry). State-changing requests also need the session's CSRF token in
 the ``X-CSRF-Token`` header (or, for the no-JavaScript e-stop and logout forms, a ``csrf`` form field) and a
@@ -26,6 +34,7 @@ API (JSON; POST bodies are JSON objects unless noted)::
 from __future__ import annotations
 
 import base64
+import datetime as dt
 import hmac
 import html
 import http.cookies
@@ -34,10 +43,14 @@ import json
 import logging
 import math
 import re
+import socket
+import ssl
+import stat
 import threading
 import time
 from collections import Counter
 from collections.abc import Callable
+from dataclasses import dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from types import TracebackType
@@ -45,6 +58,9 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal, Self, TypeVar
 from urllib.parse import parse_qs, unquote, urlsplit
 
 import numpy as np
+from cryptography import x509
+from cryptography.hazmat.primitives import serialization
+from cryptography.x509.oid import ExtendedKeyUsageOID
 from pydantic import BaseModel, ConfigDict, StringConstraints, ValidationError
 
 from sarmesh.errors import CommandRejectedError, ConfigError, SarmeshError
@@ -63,6 +79,13 @@ T = TypeVar("T")
 
 STATIC_DIR = Path(__file__).with_name("panel_static")
 COOKIE = "sarmesh_panel"
+#: The cookie's name over HTTPS: browsers keep a ``__Host-`` cookie only if it is Secure, host-only and Path=/,
+#: so nothing served over plain HTTP on the same host can set or shadow it.
+TLS_COOKIE = f"__Host-{COOKIE}"
+#: One year: the usual HSTS lifetime; the certificate outlives a mission anyway.
+HSTS = "max-age=31536000"
+#: A certificate that expires sooner than this gets a warning at start.
+_EXPIRY_WARNING = dt.timedelta(days=7)
 _CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8", ".css": "text/css"}
 _CSP = (
     "default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' data:; connect-src 'self'; "
@@ -84,6 +107,135 @@ def load_operators(section: PanelSection, base_dir: Path) -> Operators:
         )
     path = section.operators if section.operators.is_absolute() else base_dir / section.operators
     return Operators.load(path)
+
+
+@dataclass(frozen=True)
+class PanelTls:
+    """The panel's TLS server context and what its certificate says (names, expiry in UTC)."""
+
+    context: ssl.SSLContext
+    certificate: Path
+    private_key: Path
+    dns_names: tuple[str, ...]
+    ip_addresses: tuple[str, ...]
+    not_after: dt.datetime
+
+
+def _read(path: Path, what: str) -> bytes:
+    try:
+        return path.read_bytes()
+    except FileNotFoundError as exc:
+        raise ConfigError(f"[panel] {what} {path} does not exist") from exc
+    except OSError as exc:
+        raise ConfigError(f"[panel] {what} {path} is unreadable: {exc}") from exc
+
+
+def load_tls(section: PanelSection, base_dir: Path, *, now: dt.datetime | None = None) -> PanelTls | None:
+    """The HTTPS context for ``[panel] certificate`` + ``private_key`` (paths relative to ``base_dir``).
+
+    None without them (plain HTTP). Raise :class:`ConfigError` naming the file and the problem: missing,
+    unreadable, not PEM, an encrypted key, a key that does not belong to the certificate, a certificate
+    outside its validity at ``now`` (default: the clock), a CA certificate, or one not for TLS servers.
+    """
+    if section.certificate is None or section.private_key is None:
+        return None
+    cert_path = section.certificate if section.certificate.is_absolute() else base_dir / section.certificate
+    key_path = section.private_key if section.private_key.is_absolute() else base_dir / section.private_key
+    try:
+        cert = x509.load_pem_x509_certificate(_read(cert_path, "certificate"))
+    except ValueError as exc:
+        raise ConfigError(f"[panel] certificate {cert_path} is not a PEM certificate: {exc}") from exc
+    try:
+        key = serialization.load_pem_private_key(_read(key_path, "private_key"), password=None)
+    except TypeError as exc:
+        raise ConfigError(
+            f"[panel] private_key {key_path} is encrypted; the panel needs an unencrypted key (as `sarmesh certs "
+            f"issue` writes): {exc}"
+        ) from exc
+    except ValueError as exc:
+        raise ConfigError(f"[panel] private_key {key_path} is not a PEM private key: {exc}") from exc
+    spki = serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo
+    if key.public_key().public_bytes(*spki) != cert.public_key().public_bytes(*spki):
+        raise ConfigError(f"[panel] private_key {key_path} does not belong to certificate {cert_path}")
+    t = now or dt.datetime.now(dt.UTC)
+    if t >= cert.not_valid_after_utc:
+        raise ConfigError(
+            f"[panel] certificate {cert_path} expired on {cert.not_valid_after_utc:%Y-%m-%d %H:%M} UTC; issue a new "
+            "one (sarmesh certs issue --role ncc ... --force)"
+        )
+    if t < cert.not_valid_before_utc:
+        raise ConfigError(
+            f"[panel] certificate {cert_path} is not valid before {cert.not_valid_before_utc:%Y-%m-%d %H:%M} UTC "
+            f"(now {t:%Y-%m-%d %H:%M} UTC): is this machine's clock right?"
+        )
+    exts = {type(e.value): e.value for e in cert.extensions}
+    basic = exts.get(x509.BasicConstraints)
+    if isinstance(basic, x509.BasicConstraints) and basic.ca:
+        raise ConfigError(
+            f"[panel] certificate {cert_path} is a CA certificate; give the NCC's own (sarmesh certs issue --role ncc)"
+        )
+    eku = exts.get(x509.ExtendedKeyUsage)
+    if isinstance(eku, x509.ExtendedKeyUsage) and ExtendedKeyUsageOID.SERVER_AUTH not in eku:
+        raise ConfigError(f"[panel] certificate {cert_path} is not for TLS servers (no serverAuth usage)")
+    san = exts.get(x509.SubjectAlternativeName)
+    if isinstance(san, x509.SubjectAlternativeName):
+        dns_names = tuple(san.get_values_for_type(x509.DNSName))
+        ips = tuple(str(a) for a in san.get_values_for_type(x509.IPAddress))
+    else:
+        dns_names, ips = (), ()
+    context = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+    context.minimum_version = ssl.TLSVersion.TLSv1_2
+    context.set_alpn_protocols(["http/1.1"])
+    try:
+        context.load_cert_chain(cert_path, key_path)
+    except (ssl.SSLError, OSError) as exc:
+        raise ConfigError(f"[panel] TLS cannot use {cert_path} with {key_path}: {exc}") from exc
+    if t + _EXPIRY_WARNING > cert.not_valid_after_utc:
+        log.warning("control panel certificate %s expires on %s", cert_path, cert.not_valid_after_utc)
+    try:
+        if stat.S_IMODE(key_path.stat().st_mode) & 0o077:
+            log.warning("control panel private key %s is readable by other users: chmod 600 it", key_path)
+    except OSError:
+        pass
+    return PanelTls(context, cert_path, key_path, dns_names, ips, cert.not_valid_after_utc)
+
+
+def _url_host(host: str) -> str:
+    return host if ":" not in host else f"[{host}]"
+
+
+def _panel_urls(host: str, port: int, tls: PanelTls | None) -> list[str]:
+    """The panel's URLs, the one to print first, for a server on ``host:port``; logs what is unsafe about them.
+
+    Plain HTTP beyond loopback gets a warning. HTTPS on a wildcard address offers the certificate's names,
+    addresses first (a laptop's Wi-Fi hotspot resolves no names without mDNS); HTTPS on an address the
+    certificate does not name gets a warning, since browsers check the name they dialled.
+    """
+    try:
+        addr: ipaddress.IPv4Address | ipaddress.IPv6Address | None = ipaddress.ip_address(host)
+    except ValueError:
+        addr = None
+    if tls is None:
+        if not (addr.is_loopback if addr is not None else host == "localhost"):
+            log.warning(
+                "control panel listens on %s over plain HTTP: use it only on a trusted link, or serve HTTPS with "
+                "[panel] certificate and private_key (the NCC's certificate: see deploy/tls/README.md)",
+                f"{_url_host(host)}:{port}",
+            )
+        return [f"http://{_url_host(host)}:{port}/"]
+    hosts = [host]
+    names = (*tls.dns_names, *tls.ip_addresses)
+    if addr is not None and addr.is_unspecified:
+        named = [ip for ip in tls.ip_addresses if not ipaddress.ip_address(ip).is_loopback]
+        named += [d for d in tls.dns_names if "." in d]
+        hosts = named or hosts
+    elif host not in names and (addr is None or str(addr) not in names):
+        log.warning(
+            "control panel listens on %s but its certificate names only %s: browsers will refuse other names",
+            host,
+            ", ".join(names) or "nothing",
+        )
+    return [f"https://{_url_host(h)}:{port}/" for h in hosts]
 
 
 def parse_listen(listen: str) -> tuple[str, int]:
@@ -141,16 +293,24 @@ def _b64(arr: np.ndarray[Any, Any]) -> str:
 class ControlPanel:
     """The HTTP control panel over one :class:`NccService`. A context manager; ``close()`` is idempotent."""
 
-    def __init__(self, service: NccService, section: PanelSection, operators: Operators) -> None:
+    def __init__(
+        self, service: NccService, section: PanelSection, operators: Operators, tls: PanelTls | None = None
+    ) -> None:
+        """Serve ``section`` over HTTPS with ``tls`` (:func:`load_tls`), required when it names a certificate."""
+        if section.certificate is not None and tls is None:
+            raise ConfigError("[panel] names a certificate: pass load_tls(section, base_dir) (never plain HTTP then)")
         self.service = service
         self.section = section
         self.operators = operators
+        self.tls = tls
+        self.scheme = "https" if tls is not None else "http"
+        self.cookie_name = TLS_COOKIE if tls is not None else COOKIE
         self.sessions = SessionTable(section.session_ttl_s)
         # Per name, and (looser, since operators share a laptop) per client address.
         self.throttle_name = LoginThrottle(section.login_max_failures, section.login_window_s)
         self.throttle_addr = LoginThrottle(4 * section.login_max_failures, section.login_window_s)
         self._counts: Counter[str] = Counter()
-        self._count_lock = threading.Lock()
+        self._count_lock = threading.Condition()
         self._static = {
             p.name: (p.read_bytes(), _CONTENT_TYPES[p.suffix])
             for p in sorted(STATIC_DIR.iterdir())
@@ -161,12 +321,6 @@ class ControlPanel:
         self._engaged_lock = threading.Lock()
         self._map_base: tuple[int, str] | None = None
         host, port = parse_listen(section.listen)
-        try:
-            loopback = ipaddress.ip_address(host).is_loopback
-        except ValueError:
-            loopback = host == "localhost"
-        if not loopback:
-            log.warning("control panel listens on %s over plain HTTP: use it only on a trusted link", section.listen)
         self._estop = EStopBroadcaster(service.session, section.issuer)
         try:
             self._server = _Server((host, port), _Handler, self)
@@ -174,24 +328,32 @@ class ControlPanel:
             self._estop.close()
             raise ConfigError(f"control panel cannot listen on {section.listen}: {exc}") from exc
         self.port = int(self._server.server_address[1])
-        self.url = f"http://{host if ':' not in host else f'[{host}]'}:{self.port}/"
+        self.urls = _panel_urls(host, self.port, tls)
+        self.url = self.urls[0]
         self._closed = False
         self._thread = threading.Thread(
             target=self._server.serve_forever, kwargs={"poll_interval": 0.2}, name="ncc-panel", daemon=True
         )
         self._thread.start()
-        log.info("control panel on %s for operators %s", self.url, ", ".join(operators.names()))
+        also = f" (also {', '.join(self.urls[1:])})" if len(self.urls) > 1 else ""
+        log.info("control panel on %s%s for operators %s", self.url, also, ", ".join(operators.names()))
 
     # --- counters ----------------------------------------------------------------------------------
     def count(self, what: str) -> None:
         """Count one request outcome (``/api/stats``)."""
         with self._count_lock:
             self._counts[what] += 1
+            self._count_lock.notify_all()
 
     def stats(self) -> dict[str, int]:
-        """Panel counters: requests, logins, actions, refused requests by reason."""
+        """Panel counters: requests, logins, actions, refused requests by reason, idle TLS connections."""
         with self._count_lock:
             return dict(self._counts)
+
+    def wait_stats(self, predicate: Callable[[dict[str, int]], bool], timeout_s: float) -> bool:
+        """Wait until ``predicate(stats())`` holds (re-checked on every count); False after ``timeout_s``."""
+        with self._count_lock:
+            return self._count_lock.wait_for(lambda: predicate(dict(self._counts)), timeout_s)
 
     def refused(self, err: HttpError, detail: str) -> None:
         """Count and log (rate-limited, through the service's drop counters) one refused request."""
@@ -463,6 +625,87 @@ class _Server(ThreadingHTTPServer):
         )
         t.start()
 
+    def process_request_thread(self, request: Any, client_address: Any) -> None:
+        # The accept loop only accepts: the TLS handshake happens here, on the connection's own thread, so a
+        # client that connects and sends nothing cannot hold up anyone else.
+        conn = request
+        try:
+            if self.panel.tls is not None:
+                wrapped = self._handshake(request, client_address)
+                if wrapped is None:
+                    return
+                conn = wrapped
+            self.finish_request(conn, client_address)
+        except Exception:
+            self.handle_error(conn, client_address)
+        finally:
+            self.shutdown_request(conn)
+
+    def _handshake(self, sock: socket.socket, client_address: Any) -> ssl.SSLSocket | None:
+        """The TLS server side of ``sock`` within ``handshake_timeout_s``; None (counted) when it fails."""
+        panel = self.panel
+        assert panel.tls is not None
+        who = f"{client_address[0]}:{client_address[1]}"
+        sock.settimeout(panel.section.handshake_timeout_s)
+        try:
+            first = sock.recv(1, socket.MSG_PEEK)
+        except OSError as exc:  # the timeout included
+            # Browsers open spare connections they may never use: counted, not logged as an attack.
+            panel.count("tls_idle")
+            log.debug("control panel: %s sent nothing (%s)", who, exc)
+            return None
+        if not first:
+            panel.count("tls_idle")
+            return None
+        if first != b"\x16":  # not a TLS handshake record: most likely plain HTTP
+            self._not_tls(sock, who)
+            return None
+        conn = panel.tls.context.wrap_socket(sock, server_side=True, do_handshake_on_connect=False)
+        try:
+            conn.do_handshake()
+        except OSError as exc:  # ssl.SSLError, a reset, or the timeout
+            panel.refused(HttpError(400, "tls", f"TLS handshake failed: {exc}"), who)
+            conn.close()
+            return None
+        return conn
+
+    def _not_tls(self, sock: socket.socket, who: str) -> None:
+        """Answer a plain-HTTP request on the HTTPS port with a short text saying where to go; nothing else."""
+        panel = self.panel
+        panel.refused(HttpError(400, "not_tls", "plain HTTP on the HTTPS port"), who)
+        deadline = time.monotonic() + panel.section.handshake_timeout_s
+
+        def recv(n: int) -> bytes:
+            # One deadline for the whole request, so a client trickling bytes cannot keep the thread.
+            left_s = deadline - time.monotonic()
+            if left_s <= 0:
+                return b""
+            sock.settimeout(left_s)
+            return sock.recv(n)
+
+        head = b""
+        try:
+            # Read the request (head, and a body up to 64 KiB) first: closing with unread input resets the
+            # connection, and the client would never see the answer.
+            while b"\r\n\r\n" not in head and len(head) < 8192:
+                chunk = recv(4096)
+                if not chunk:
+                    break
+                head += chunk
+            found = re.search(rb"\r\ncontent-length:[ \t]*(\d{1,9})[ \t]*\r\n", head, re.IGNORECASE)
+            if found is not None:
+                left = min(int(found.group(1)), 1 << 16) - len(head.partition(b"\r\n\r\n")[2])
+                while left > 0 and (chunk := recv(min(left, 65536))):
+                    left -= len(chunk)
+            body = f"This is the sarmesh control panel. It speaks HTTPS only: open {panel.url}\n".encode()
+            sock.sendall(
+                b"HTTP/1.1 400 Bad Request\r\nContent-Type: text/plain; charset=utf-8\r\n"
+                + f"Content-Length: {len(body)}\r\nConnection: close\r\n\r\n".encode()
+                + body
+            )
+        except OSError:
+            pass
+
 
 _FORM = "application/x-www-form-urlencoded"
 #: A refused body up to this size is read and dropped before answering (see ``_Handler._drain``).
@@ -671,7 +914,7 @@ class _Handler(BaseHTTPRequestHandler):
             jar.load(raw)
         except http.cookies.CookieError:
             return None
-        morsel = jar.get(COOKIE)
+        morsel = jar.get(self.panel.cookie_name)
         return morsel.value if morsel is not None else None
 
     def _session(self) -> OperatorSession | None:
@@ -693,7 +936,7 @@ class _Handler(BaseHTTPRequestHandler):
 
     def _same_origin(self) -> None:
         origin = self.headers.get("Origin")
-        if origin is not None and origin != f"http://{self.headers.get('Host', '')}":
+        if origin is not None and origin != f"{self.panel.scheme}://{self.headers.get('Host', '')}":
             raise HttpError(403, "csrf", f"cross-origin request from {origin[:100]!r} refused")
 
     def _check_csrf(self, session: OperatorSession, form: dict[str, Any] | None) -> None:
@@ -782,7 +1025,15 @@ class _Handler(BaseHTTPRequestHandler):
         )
 
     def _cookie(self, token: str, max_age: int) -> str:
-        return f"{COOKIE}={token}; HttpOnly; SameSite=Strict; Path=/; Max-Age={max_age}"
+        secure = "; Secure" if self.panel.tls is not None else ""
+        return f"{self.panel.cookie_name}={token}; HttpOnly; SameSite=Strict; Path=/; Max-Age={max_age}{secure}"
+
+    def _hsts_host(self) -> bool:
+        # Chromium keeps HSTS for "localhost" too, which would break every plain-HTTP tool on this machine in
+        # that browser; browsers ignore it for IP addresses themselves (RFC 6797 8.1).
+        host = (self.headers.get("Host") or "") if self.headers else ""
+        name = host if host.startswith("[") else host.rsplit(":", 1)[0]
+        return name.lower().rstrip(".") != "localhost"
 
     # --- responses ---------------------------------------------------------------------------------
     def _headers(self, status: int, ctype: str, length: int, extra: dict[str, str] | None, cache: bool) -> None:
@@ -794,6 +1045,8 @@ class _Handler(BaseHTTPRequestHandler):
         self.send_header("X-Content-Type-Options", "nosniff")
         self.send_header("X-Frame-Options", "DENY")
         self.send_header("Referrer-Policy", "no-referrer")
+        if self.panel.tls is not None and self._hsts_host():
+            self.send_header("Strict-Transport-Security", HSTS)
         for k, v in (extra or {}).items():
             self.send_header(k, v)
         if self.close_connection:
@@ -834,4 +1087,4 @@ def _parse(model: type[_B], data: dict[str, Any]) -> _B:
         raise HttpError(400, "invalid", describe(exc)) from exc
 
 
-__all__ = ["ControlPanel", "HttpError", "load_operators", "parse_listen"]
+__all__ = ["ControlPanel", "HttpError", "PanelTls", "load_operators", "load_tls", "parse_listen"]

@@ -163,12 +163,22 @@ class NccOptions(cfgmod.Section):
 
 
 class PanelSection(cfgmod.Section):
-    """``[panel]``: the operator control panel (HTTP). Absent: no panel. It never runs without an operators file."""
+    """``[panel]``: the operator control panel (HTTP, or HTTPS with ``certificate`` + ``private_key``).
 
-    #: ``host:port``; port 0 picks a free one (printed on start). Plain HTTP: keep it on loopback or a trusted link.
+    Absent: no panel. It never runs without an operators file.
+    """
+
+    #: ``host:port``; port 0 picks a free one (printed on start). Without a certificate it is plain HTTP: keep it
+    #: on loopback or a trusted link.
     listen: str = "127.0.0.1:8080"
     #: TOML with ``[[operator]] name, hash`` (``sarmesh ncc operator add``); relative to the config file.
     operators: Path | None = None
+    #: PEM certificate and its unencrypted private key (``sarmesh certs issue --role ncc``), relative to the
+    #: config file; both or neither. With them the panel speaks HTTPS only (TLS 1.2+).
+    certificate: Path | None = None
+    private_key: Path | None = None
+    #: A client must finish its TLS handshake within this (s), or its connection is closed.
+    handshake_timeout_s: Annotated[float, Field(gt=0.0, le=60.0)] = 10.0
     session_ttl_s: Annotated[float, Field(gt=0.0, le=7 * 86400.0)] = 12 * 3600.0
     login_max_failures: Annotated[int, Field(ge=1, le=1000)] = 5
     login_window_s: Annotated[float, Field(gt=0.0, le=86400.0)] = 60.0
@@ -181,6 +191,13 @@ class PanelSection(cfgmod.Section):
         host, sep, port = self.listen.rpartition(":")
         if not sep or not host or not port.isdigit() or int(port) > 65535:
             raise ValueError(f"listen {self.listen!r} is not 'host:port'")
+        if (self.certificate is None) != (self.private_key is None):
+            given, missing = ("certificate", "private_key")
+            if self.certificate is None:
+                given, missing = missing, given
+            raise ValueError(
+                f"[panel] has {given} but no {missing}: HTTPS needs both (or neither, for plain HTTP on loopback)"
+            )
         return self
 
 
@@ -982,10 +999,13 @@ def run(cfg: NccConfig, base_dir: Path, stop: threading.Event, ready: Callable[[
     except OSError as exc:
         raise ConfigError(f"cannot create the directory of the mission store {path}: {exc}") from exc
     operators = None
+    tls = None
     if cfg.panel is not None:
-        from sarmesh.ncc.control_panel import load_operators
+        from sarmesh.ncc.control_panel import load_operators, load_tls
 
-        operators = load_operators(cfg.panel, base_dir)  # refuse a panel without logins before opening anything
+        # Refuse a panel without logins, or with a certificate it cannot serve, before opening anything.
+        operators = load_operators(cfg.panel, base_dir)
+        tls = load_tls(cfg.panel, base_dir)
     with (
         MissionStore(path, cfg.store.synchronous) as store,
         open_session(cfg.zenoh, cfg.mission.id) as session,
@@ -996,7 +1016,7 @@ def run(cfg: NccConfig, base_dir: Path, stop: threading.Event, ready: Callable[[
         if cfg.panel is not None and operators is not None:
             from sarmesh.ncc.control_panel import ControlPanel
 
-            panel = extras.enter_context(ControlPanel(service, cfg.panel, operators))
+            panel = extras.enter_context(ControlPanel(service, cfg.panel, operators, tls))
             panel_note = f"; panel {panel.url}"
         if ready is not None:
             ready(

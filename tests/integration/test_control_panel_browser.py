@@ -3,7 +3,8 @@
 An operator logs in, sees the robot in the fleet table and the coverage grow, confirms a victim a test session
 reports, presses E-STOP ALL (the robot stops: checked on the robot's own telemetry), releases it, stops and
 releases the robot alone, re-plans so it works again, and finally uses the e-stop on a page whose main script
-failed to load. Loopback only; every process is stopped by the test.
+failed to load. A second run serves the panel over HTTPS with a mission CA's NCC certificate. Loopback only;
+every process is stopped by the test.
 Set ``PANEL_SCREENSHOT_PNG=/path.png`` to keep a screenshot (not ``SARMESH_*``: those are config overrides).
 """
 
@@ -24,6 +25,7 @@ from sarmesh.ncc.panel_auth import add_operator
 from sarmesh.ncc.store import MissionStore
 from sarmesh.procs import ProcessGroup, agent_toml, endpoint, free_port
 from sarmesh.schemas.detections import Detection3D
+from sarmesh.security import certs
 
 pytestmark = pytest.mark.integration
 
@@ -181,3 +183,68 @@ def test_operator_drives_the_mission_from_a_real_browser(
         ("ops-lead", "estop"),
         ("ops-lead", "estop_release"),
     ]
+
+
+def test_operator_uses_the_panel_over_https(procs: ProcessGroup, mission: str) -> None:
+    """HTTPS with the NCC's certificate: a browser that does not trust the mission CA is refused; one that goes on
+    anyway (Playwright cannot add a root CA to headless Chromium without NSS tools) logs in, gets a Secure
+    ``__Host-`` cookie, a secure context, and its e-stop passes the same-origin check; plain HTTP gets a note."""
+    if not CHROMIUM.exists():
+        pytest.skip(f"{CHROMIUM} is missing (apt-get install chromium)")
+    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
+
+    procs.write("area.map", f"type octile\nheight {H}\nwidth {W}\nmap\n" + ("." * W + "\n") * H)
+    certs.create_ca(procs.dir / "pki", mission)
+    certs.issue(procs.dir / "pki", "ncc", "ncc", dns=["ncc.local"], ips=["127.0.0.1"])
+    add_operator(procs.dir / "operators.toml", "ops-lead", PASSWORD, iterations=1_000)
+    db = procs.dir / "mission.sqlite"
+    cfg = procs.write(
+        "ncc.toml",
+        f'[mission]\nid = "{mission}"\narea = "area.map"\ncell_size_m = 1.0\n\n'
+        f'[zenoh]\nmode = "router"\nlisten = ["{endpoint(free_port())}"]\nmulticast = false\n\n'
+        f'[store]\npath = "{db}"\nsynchronous = "NORMAL"\n\n'
+        '[panel]\nlisten = "127.0.0.1:0"\noperators = "operators.toml"\n'
+        'certificate = "pki/ncc.pem"\nprivate_key = "pki/ncc.key"\n',
+    )
+    ncc = procs.start("ncc", ["ncc", "--config", str(cfg)])
+    line = ncc.wait_for("ncc up", 30.0)
+    match = re.search(r"panel (https://127\.0\.0\.1:(\d+)/)", line)
+    assert match, line
+    url = match.group(1)
+    with sync_api.sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=ARGS)
+        try:
+            strict = browser.new_context()
+            with pytest.raises(sync_api.Error, match="ERR_CERT_AUTHORITY_INVALID"):
+                strict.new_page().goto(url)
+            strict.close()
+
+            context = browser.new_context(ignore_https_errors=True)
+            page = context.new_page()
+            page.set_default_timeout(15_000)
+            page.goto(url)
+            page.wait_for_url(re.compile(r"/login$"))
+            page.fill("#login-name", "ops-lead")
+            page.fill("#login-password", PASSWORD)
+            page.click("#login-submit")
+            page.wait_for_url(url)
+            page.wait_for_function("() => document.getElementById('coverage-pct').textContent.includes('cells')")
+            assert page.evaluate("window.isSecureContext") is True
+            (cookie,) = context.cookies()
+            assert cookie["name"] == "__Host-sarmesh_panel" and cookie["secure"] and cookie["httpOnly"]
+            assert cookie["sameSite"] == "Strict" and cookie["domain"] == "127.0.0.1"
+            page.click("#estop-all-btn")
+            page.locator("#estop-status", has_text="E-STOP ENGAGED").wait_for()
+            page.click("#release-all-btn")
+            page.locator("#estop-status", has_text="e-stop released").wait_for()
+
+            plain = context.new_page()
+            response = plain.goto(url.replace("https://", "http://"))
+            assert response is not None and response.status == 400
+            assert "HTTPS only" in plain.content() and "coverage" not in plain.content()
+        finally:
+            browser.close()
+    assert ncc.stop() == 0
+    with MissionStore(db) as store:
+        acts = [(op, action) for _, op, action, _ in store.operator_actions()]
+    assert acts == [("ops-lead", "login"), ("ops-lead", "estop"), ("ops-lead", "estop_release")]

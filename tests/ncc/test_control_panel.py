@@ -1,12 +1,18 @@
-"""The control panel over HTTP against a real NccService on real loopback Zenoh sessions and a real store."""
+"""The control panel over HTTP and HTTPS against a real NccService on real loopback Zenoh sessions and a real store.
+
+HTTPS uses a mission CA and an NCC certificate made by :mod:`sarmesh.security.certs` in the test's directory.
+"""
 
 from __future__ import annotations
 
 import base64
+import datetime as dt
 import http.client
 import io
 import json
 import os
+import socket
+import ssl
 import stat
 import threading
 import time
@@ -16,6 +22,7 @@ from types import SimpleNamespace
 from typing import Any
 
 import pytest
+from cryptography.hazmat.primitives import serialization
 from pydantic import ValidationError
 
 from sarmesh.cli import main as sarmesh_main
@@ -23,11 +30,12 @@ from sarmesh.errors import ConfigError
 from sarmesh.middleware import keys
 from sarmesh.middleware.session import Session
 from sarmesh.ncc import panel_auth
-from sarmesh.ncc.control_panel import ControlPanel, load_operators
+from sarmesh.ncc.control_panel import ControlPanel, _panel_urls, load_operators, load_tls
 from sarmesh.ncc.panel_auth import Operators, SessionTable, add_operator, hash_password
-from sarmesh.ncc.service import NccConfig, PanelSection, run
+from sarmesh.ncc.service import NccConfig, PanelSection, load_config, run
 from sarmesh.ncc.store import MissionStore
 from sarmesh.schemas.safety import EStop
+from sarmesh.security import certs
 from tests.conftest import wait_routed
 from tests.ncc.test_service import Rig, _det, small_mission
 
@@ -39,8 +47,9 @@ FAST = 1_000  # PBKDF2 iterations for test files only (the loader's floor); real
 class Client:
     """A tiny HTTP client with one cookie, like a browser tab."""
 
-    def __init__(self, port: int) -> None:
+    def __init__(self, port: int, tls: ssl.SSLContext | None = None) -> None:
         self.port = port
+        self.tls = tls
         self.cookie: str | None = None
         self.csrf: str | None = None
 
@@ -55,7 +64,11 @@ class Client:
         csrf: bool = True,
         headers: dict[str, str] | None = None,
     ) -> tuple[int, dict[str, str], Any]:
-        conn = http.client.HTTPConnection("127.0.0.1", self.port, timeout=20)
+        conn = (
+            http.client.HTTPSConnection("127.0.0.1", self.port, timeout=20, context=self.tls)
+            if self.tls is not None
+            else http.client.HTTPConnection("127.0.0.1", self.port, timeout=20)
+        )
         h = dict(headers or {})
         if self.cookie:
             h["Cookie"] = self.cookie
@@ -95,11 +108,13 @@ class PanelRig:
         add_operator(self.operators_file, "bob", "bobs password", iterations=FAST)
         opts: dict[str, Any] = {"listen": "127.0.0.1:0", "operators": self.operators_file, **section}
         self.section = PanelSection(**opts)
-        self.panel = ControlPanel(rig.service, self.section, load_operators(self.section, tmp))
+        self.panel = ControlPanel(
+            rig.service, self.section, load_operators(self.section, tmp), load_tls(self.section, tmp)
+        )
         self.port = self.panel.port
 
-    def client(self) -> Client:
-        return Client(self.port)
+    def client(self, tls: ssl.SSLContext | None = None) -> Client:
+        return Client(self.port, tls)
 
     def actions(self) -> list[tuple[str, str, dict[str, Any]]]:
         return [(op, action, args) for _, op, action, args in self.rig.store.operator_actions()]
@@ -474,3 +489,238 @@ def test_deploy_example_operators_file_holds_the_documented_demo_password() -> N
     assert ops.verify("demo", "sarmesh-demo")
     text = (deploy / "ncc.toml").read_text()
     assert "[panel]" in text
+
+
+# --- HTTPS ---------------------------------------------------------------------------------------
+def _pki(directory: Path, *ips: str) -> tuple[Path, certs.Issued]:
+    """A mission CA and the NCC's certificate, as ``sarmesh certs init`` / ``issue --role ncc`` make them."""
+    ca = certs.create_ca(directory, "quarry")
+    return ca.cert, certs.issue(directory, "ncc", "ncc", dns=["ncc.local"], ips=ips or ("127.0.0.1",))
+
+
+def _trusting(ca: Path) -> ssl.SSLContext:
+    """A client context that trusts only ``ca`` (and checks the server's name, as browsers do)."""
+    return ssl.create_default_context(cafile=str(ca))
+
+
+def _tls_section(tmp: Path, **extra: Any) -> PanelSection:
+    return PanelSection(certificate=Path("pki/ncc.pem"), private_key=Path("pki/ncc.key"), **extra)
+
+
+@pytest.fixture
+def tprig(mission: str, session_factory: Callable[..., Session], tmp_path: Path) -> Iterator[PanelRig]:
+    _pki(tmp_path / "pki")
+    rig = Rig(mission, session_factory, tmp_path, small_mission())
+    p: PanelRig | None = None
+    try:
+        # A handshake deadline far beyond what any test here takes: a silent client must still be connected
+        # when the good one has been served.
+        p = PanelRig(rig, tmp_path, certificate="pki/ncc.pem", private_key="pki/ncc.key", handshake_timeout_s=60.0)
+        yield p
+    finally:
+        if p is not None:
+            p.panel.close()
+        rig.close()
+
+
+def _ca(prig: PanelRig) -> Path:
+    return prig.operators_file.parent / "pki" / certs.CA_CERT
+
+
+def _read_to_eof(sock: socket.socket) -> bytes:
+    sock.settimeout(20.0)
+    out = b""
+    while chunk := sock.recv(4096):
+        out += chunk
+    return out
+
+
+def test_an_https_client_trusting_the_mission_ca_logs_in_and_acts(tprig: PanelRig) -> None:
+    port = tprig.port
+    assert tprig.panel.url == f"https://127.0.0.1:{port}/"
+    c = tprig.client(_trusting(_ca(tprig)))
+    status, hdrs, _ = c.request("GET", "/login")
+    assert status == 200 and hdrs["strict-transport-security"] == "max-age=31536000"
+    status, hdrs, data = c.request("POST", "/api/login", {"name": "alice", "password": PASSWORD}, csrf=False)
+    assert status == 200, data
+    attrs = [a.strip() for a in hdrs["set-cookie"].split(";")]
+    assert attrs[0].startswith("__Host-sarmesh_panel=") and len(attrs[0]) > 40
+    assert {"Secure", "HttpOnly", "SameSite=Strict", "Path=/"} <= set(attrs)
+    assert not any(a.lower().startswith("domain=") for a in attrs)  # a __Host- cookie is host-only
+    c.csrf = data["csrf"]
+    assert c.request("GET", "/api/session")[0] == 200
+    # Same origin now means https: the http:// origin of the same host and port is another origin.
+    assert c.request("POST", "/api/estop", {}, headers={"Origin": f"http://127.0.0.1:{port}"})[0] == 403
+    status, _, data = c.request(
+        "POST", "/api/estop", {"reason": "tls"}, headers={"Origin": f"https://127.0.0.1:{port}"}
+    )
+    assert status == 200 and data["engaged"] and data["recorded"], data
+    _, _, fleet = c.request("GET", "/api/fleet")
+    assert fleet["estop_all"]
+    assert [(op, a) for op, a, _ in tprig.actions()] == [("alice", "login"), ("alice", "estop")]
+    # The DNS name in the certificate verifies too; the protocol is TLS 1.2 or newer.
+    with (
+        socket.create_connection(("127.0.0.1", port), timeout=20) as raw,
+        _trusting(_ca(tprig)).wrap_socket(raw, server_hostname="ncc.local") as tls,
+    ):
+        assert tls.version() in ("TLSv1.2", "TLSv1.3")
+        peer = tls.getpeercert()
+        assert peer is not None and ("commonName", "ncc") in [kv for rdn in peer["subject"] for kv in rdn]
+    # A client that insists on TLS 1.2 gets it.
+    ctx12 = _trusting(_ca(tprig))
+    ctx12.maximum_version = ssl.TLSVersion.TLSv1_2
+    assert Client(port, ctx12).login() == 200
+
+
+def test_a_client_not_trusting_the_mission_ca_fails_verification(tprig: PanelRig, tmp_path: Path) -> None:
+    other = certs.create_ca(tmp_path / "other", "elsewhere")
+    for ctx, name in (
+        (_trusting(other.cert), "127.0.0.1"),  # another mission's CA
+        (ssl.create_default_context(), "127.0.0.1"),  # the public CAs
+        (_trusting(_ca(tprig)), "evil.example"),  # the right CA, but a name the certificate does not hold
+    ):
+        with (
+            socket.create_connection(("127.0.0.1", tprig.port), timeout=20) as raw,
+            pytest.raises(ssl.SSLCertVerificationError),
+        ):
+            ctx.wrap_socket(raw, server_hostname=name)
+    with pytest.raises(ssl.SSLCertVerificationError):
+        Client(tprig.port, _trusting(other.cert)).login()
+    panel = tprig.panel
+    assert panel.wait_stats(lambda s: s.get("refused_tls", 0) >= 4, 10.0), panel.stats()
+    assert panel.stats()["refused_tls"] == 4 and "logins" not in panel.stats()
+    assert tprig.rig.service.drops.total("ncc/panel") == 4
+    assert tprig.client(_trusting(_ca(tprig))).login() == 200
+
+
+def test_plain_http_on_the_https_port_gets_nothing_useful_and_the_next_client_is_served(tprig: PanelRig) -> None:
+    good = tprig.client(_trusting(_ca(tprig)))
+    assert good.login() == 200
+    plain = Client(tprig.port)
+    plain.cookie = good.cookie  # even with a live session token
+    status, hdrs, body = plain.request("GET", "/api/fleet")
+    assert status == 400 and hdrs["content-type"].startswith("text/plain")
+    assert b"HTTPS only" in body and tprig.panel.url.encode() in body
+    assert b"robots" not in body and "set-cookie" not in hdrs
+    status, _, body = plain.request("POST", "/api/estop", {"reason": "over http"})
+    assert status == 400 and b"HTTPS only" in body
+    # One with a large body gets the same answer.
+    with socket.create_connection(("127.0.0.1", tprig.port), timeout=20) as raw:
+        raw.sendall(b"POST /login HTTP/1.1\r\nHost: x\r\nContent-Length: 40000\r\n\r\n" + b"n" * 40000)
+        assert _read_to_eof(raw).startswith(b"HTTP/1.1 400 Bad Request\r\n")
+    # Bytes that start like a TLS record but are not a handshake: the server answers with an alert and hangs up.
+    with socket.create_connection(("127.0.0.1", tprig.port), timeout=20) as raw:
+        raw.sendall(b"\x16\x03\x01\x00\x05hello")
+        assert b"robots" not in _read_to_eof(raw)
+    panel = tprig.panel
+    assert panel.wait_stats(lambda s: s.get("refused_tls", 0) >= 1, 10.0), panel.stats()
+    status, _, fleet = good.request("GET", "/api/fleet")
+    assert status == 200 and not fleet["estop_all"]
+    stats = panel.stats()
+    assert stats["refused_not_tls"] == 3 and stats["refused_tls"] == 1
+    assert tprig.rig.service.drops.total("ncc/panel") == 4
+    assert [a for _, a, _ in tprig.actions()] == ["login"]
+
+
+def test_a_silent_client_does_not_hold_up_a_good_one(tprig: PanelRig) -> None:
+    silent = socket.create_connection(("127.0.0.1", tprig.port), timeout=20)  # connects, sends nothing
+    stalled = socket.create_connection(("127.0.0.1", tprig.port), timeout=20)
+    stalled.sendall(b"\x16\x03\x01")  # starts a TLS record, then nothing
+    try:
+        c = tprig.client(_trusting(_ca(tprig)))
+        assert c.login() == 200
+        assert c.request("GET", "/api/session")[0] == 200
+        assert c.request("POST", "/api/replan", {})[0] == 409  # served, and refused only for want of a fleet
+        for sock in (silent, stalled):
+            sock.setblocking(False)
+            with pytest.raises(BlockingIOError):  # still connected: the server neither closed nor answered it
+                sock.recv(1)
+    finally:
+        silent.close()
+        stalled.close()
+
+
+def test_a_client_that_never_finishes_its_handshake_is_hung_up_on(tprig: PanelRig, tmp_path: Path) -> None:
+    section = _tls_section(tmp_path, listen="127.0.0.1:0", operators=tprig.operators_file, handshake_timeout_s=0.2)
+    with ControlPanel(tprig.rig.service, section, tprig.panel.operators, load_tls(section, tmp_path)) as panel:
+        silent = socket.create_connection(("127.0.0.1", panel.port), timeout=20)
+        stalled = socket.create_connection(("127.0.0.1", panel.port), timeout=20)
+        stalled.sendall(b"\x16\x03\x01")
+        try:
+            assert _read_to_eof(silent) == b""
+            assert _read_to_eof(stalled) == b""
+        finally:
+            silent.close()
+            stalled.close()
+        assert panel.wait_stats(lambda s: s.get("tls_idle", 0) == 1 and s.get("refused_tls", 0) == 1, 10.0), (
+            panel.stats()
+        )
+
+
+def test_https_config_errors_name_the_problem(tmp_path: Path) -> None:
+    _, ncc = _pki(tmp_path / "pki")
+    certs.issue(tmp_path / "pki", "robot", "r1")
+    add_operator(tmp_path / "operators.toml", "alice", PASSWORD, iterations=FAST)
+    (tmp_path / "a.map").write_text("type octile\nheight 2\nwidth 2\nmap\n..\n..\n")
+    db = tmp_path / "db.sqlite"
+
+    def config(panel: str) -> Path:
+        path = tmp_path / "ncc.toml"
+        path.write_text(
+            f'[mission]\nid = "m"\narea = "a.map"\n\n[store]\npath = "{db}"\n\n'
+            f'[panel]\nlisten = "127.0.0.1:0"\noperators = "operators.toml"\n{panel}\n'
+        )
+        return path
+
+    with pytest.raises(ConfigError, match="has certificate but no private_key: HTTPS needs both"):
+        load_config(config('certificate = "pki/ncc.pem"'))
+    with pytest.raises(ConfigError, match="has private_key but no certificate"):
+        load_config(config('private_key = "pki/ncc.key"'))
+
+    def refused(cert: str, key: str, match: str, now: dt.datetime | None = None) -> None:
+        with pytest.raises(ConfigError, match=match):
+            load_tls(PanelSection(certificate=Path(cert), private_key=Path(key)), tmp_path, now=now)
+
+    refused("pki/ncc.pem", "pki/r1.key", r"private_key .*r1\.key does not belong to certificate .*ncc\.pem")
+    refused("pki/nothing.pem", "pki/ncc.key", r"certificate .*nothing\.pem does not exist")
+    refused("pki/ncc.pem", "pki/nothing.key", r"private_key .*nothing\.key does not exist")
+    refused("pki", "pki/ncc.key", r"certificate .*pki is unreadable")  # a directory: unreadable even as root
+    (tmp_path / "junk.pem").write_text("-----BEGIN CERTIFICATE-----\nnot base64\n")
+    refused("junk.pem", "pki/ncc.key", "is not a PEM certificate")
+    refused("pki/ncc.pem", "junk.pem", "is not a PEM private key")
+    refused("pki/ca.pem", "pki/ca.key", "is a CA certificate")
+    info = certs.describe(ncc.cert)
+    refused("pki/ncc.pem", "pki/ncc.key", "expired on", now=info.not_after + dt.timedelta(seconds=1))
+    refused("pki/ncc.pem", "pki/ncc.key", "not valid before .* clock", now=info.not_before - dt.timedelta(hours=1))
+    key = serialization.load_pem_private_key(ncc.key.read_bytes(), password=None)
+    locked = key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.BestAvailableEncryption(b"pw")
+    )
+    (tmp_path / "locked.key").write_bytes(locked)
+    refused("pki/ncc.pem", "locked.key", "is encrypted")
+    assert load_tls(PanelSection(), tmp_path) is None  # neither: plain HTTP
+    assert load_tls(_tls_section(tmp_path), tmp_path) is not None
+
+    # ``sarmesh ncc`` refuses before it opens a session or the store.
+    cfg, base = load_config(config('certificate = "pki/ncc.pem"\nprivate_key = "pki/r1.key"'))
+    with pytest.raises(ConfigError, match="does not belong"):
+        run(cfg, base, threading.Event())
+    assert not db.exists()
+
+
+def test_panel_urls_name_what_browsers_accept_and_warn_about_the_rest(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    _pki(tmp_path / "pki", "10.42.0.1", "127.0.0.1")
+    tls = load_tls(_tls_section(tmp_path), tmp_path)
+    assert tls is not None and tls.dns_names == ("ncc", "ncc.local") and tls.ip_addresses == ("10.42.0.1", "127.0.0.1")
+    with caplog.at_level("WARNING", logger="sarmesh.ncc.panel"):
+        assert _panel_urls("0.0.0.0", 8443, tls) == ["https://10.42.0.1:8443/", "https://ncc.local:8443/"]
+        assert _panel_urls("10.42.0.1", 8443, tls) == ["https://10.42.0.1:8443/"]
+        assert _panel_urls("127.0.0.1", 8080, None) == ["http://127.0.0.1:8080/"]
+        assert not caplog.records
+        assert _panel_urls("192.168.7.2", 8443, tls) == ["https://192.168.7.2:8443/"]
+        assert "certificate names only ncc, ncc.local, 10.42.0.1, 127.0.0.1" in caplog.text
+        caplog.clear()
+        assert _panel_urls("0.0.0.0", 8080, None) == ["http://0.0.0.0:8080/"]
+        assert "plain HTTP" in caplog.text and "[panel] certificate and private_key" in caplog.text
