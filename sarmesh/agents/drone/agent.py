@@ -1064,13 +1064,15 @@ class DroneAgent(RobotAgent):
                     "hover first",
                 )
         x, y = self.frame.enu(pos.lat_deg, pos.lon_deg)
-        mark = len(link.status_texts())
+        mark = link.text_mark()
         mark_sent()
         if c.payload_release == "gripper":
             self._command(ctx, "gripper release", lambda: link.gripper(release=True))
         else:
             self._command(ctx, "payload servo", lambda: link.set_servo(c.payload_servo, c.payload_release_pwm))
-        said = [t.text for t in link.status_texts()[mark:] if "ripper" in t.text or "ayload" in t.text]
+        said = [
+            t.text for t in link.texts_since(mark, wait_s=0.3, match=lambda t: "ripper" in t.text or "ayload" in t.text)
+        ]
         where = f"at ({x:.1f}, {y:.1f}) m, {pos.rel_alt_m:.1f} m above home"
         return f"{where} ({said[-1]})" if said else where
 

@@ -1179,6 +1179,24 @@ class MavlinkLink:
         with self._cv:
             return [t for _, t in self._texts]
 
+    def text_mark(self) -> int:
+        """A mark for :meth:`texts_since`: the sequence number of the newest STATUSTEXT so far."""
+        return self._text_mark()
+
+    def texts_since(
+        self, mark: int, *, wait_s: float = 0.0, match: Callable[[StatusText], bool] | None = None
+    ) -> list[StatusText]:
+        """STATUSTEXTs received after ``mark`` (those ``match`` accepts), waiting up to ``wait_s`` for one:
+        an autopilot may send its word on a command just after the COMMAND_ACK."""
+        deadline = time.monotonic() + wait_s
+        with self._cv:
+            while True:
+                texts = [t for seq, t in self._texts if seq > mark and (match is None or match(t))]
+                remaining = deadline - time.monotonic()
+                if texts or remaining <= 0:
+                    return texts
+                self._cv.wait(remaining)
+
     @contextlib.contextmanager
     def _expect(self, match: Callable[[Any], bool]) -> Iterator[_Waiter]:
         waiter = _Waiter(match)
