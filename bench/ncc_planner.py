@@ -20,6 +20,7 @@ from sarmesh.ncc.mission import MissionDefinition, mission_from_grid
 from sarmesh.ncc.path_cover_walk import _two_matching
 
 SEEDS = range(5)
+DROPOUT_SEEDS = range(10)  # the first len(SEEDS) give the headline figures, all of them the wider check
 
 
 def blocks(n: int, density: float, seed: int) -> np.ndarray:
@@ -127,7 +128,7 @@ def timing() -> None:
 def dropout() -> None:
     print("drop-out half-way (r1 lost): survivors' makespan for the rest vs new lower bound")
     rows = []
-    for seed in SEEDS:
+    for seed in DROPOUT_SEEDS:
         mission = mission_from_grid("b", blocks(50, 0.17, seed), 1.0)
         robots = fleet(50, "spread")
         plan = plan_coverage(mission, robots)
@@ -163,11 +164,19 @@ def dropout() -> None:
                 re.makespan_s / wl,
             )
         )
+    wide = rows
+    rows = rows[: len(SEEDS)]
     print(
         f"  ours: mean {statistics.mean(r[0] for r in rows):.4f}, worst {max(r[0] for r in rows):.4f} x new bound "
         f"(target <= 1.05; vs walk_lb worst {max(r[4] for r in rows):.4f}); "
         f"re-plan median {statistics.median(r[1] for r in rows) * 1000:.0f} ms (budget 300 ms, "
         f"ratio {statistics.median(r[1] for r in rows) / 0.3:.2f})"
+    )
+    print(
+        f"  ours over {len(wide)} seeds: mean {statistics.mean(r[0] for r in wide):.4f}, "
+        f"worst {max(r[0] for r in wide):.4f} x new bound (seed {max(range(len(wide)), key=lambda i: wide[i][0])}); "
+        f"re-plan median {statistics.median(r[1] for r in wide) * 1000:.0f} ms, "
+        f"worst {max(r[1] for r in wide) * 1000:.0f} ms"
     )
     print(
         f"  baselines (same run): orphan area to one survivor {statistics.mean(r[2] for r in rows):.3f} x, "

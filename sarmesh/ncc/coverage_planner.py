@@ -10,7 +10,9 @@ branches instead, :mod:`tree_partition`) → a coverage walk per region (:mod:`p
 :mod:`walk_tour_search`) → one round of share correction so that walk lengths (not just region sizes)
 balance (by whole 2×2 blocks where the split is made of them) → an iterated local search on whichever walk
 is slowest. Re-plans after a loss also try keeping each survivor's leftovers (:mod:`remaining_split`,
-:mod:`orphan_proximity_split`); the local search runs after that choice, on the winner only.
+:mod:`orphan_proximity_split`); the winner's walks then hand cells between each other (tail swaps and run
+moves between walks, :mod:`walk_exchange`: a re-plan's regions need not stay connected), and the local
+search runs after that choice, on the winner only.
 
 Units: cells and seconds. A robot's rate is ``speed_mps × sweep_width_m / cell_size_m²`` cells per second,
 its time is ``len(path) / rate`` (every visited cell, revisits and transit included). Re-planning after a
@@ -41,6 +43,7 @@ from sarmesh.ncc.region_balance import balance_regions, is_simple
 from sarmesh.ncc.region_split import repair_connectivity, tie_broken, tune_voronoi
 from sarmesh.ncc.remaining_split import RemainingSplit, split_remaining
 from sarmesh.ncc.tree_partition import tree_partition
+from sarmesh.ncc.walk_exchange import exchange_walks
 from sarmesh.ncc.walk_tour_search import shorten_walk
 
 _FOUR = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], dtype=bool)
@@ -59,6 +62,7 @@ _SHARE_LIMIT = -0.5  # cells: a corrected split's worst |size - target| stays th
 _SHIFT_BLOCKS = 0.018
 _SHIFT_CELLS = 0.01
 _SEED_SPACING = 3.0  # cells; closer seeds make the Voronoi offsets too coarse to balance
+_EXCHANGE_S = 0.1  # most seconds a re-plan's walks spend exchanging cells (a cap for slow machines)
 
 
 @dataclass(frozen=True)
@@ -472,7 +476,9 @@ def plan_coverage(
 
     With ``previous`` (the plan being replaced, e.g. after a robot was lost), a second candidate keeps
     each robot's uncovered cells of its previous region and splits only the rest by remaining time
-    (:mod:`remaining_split`); the candidate with the smaller makespan is returned.
+    (:mod:`remaining_split`); the candidate with the smaller makespan is kept, and its walks exchange tails
+    and runs of cells where that lowers the makespan (:mod:`walk_exchange`). Regions of such a re-plan may
+    be disconnected and its shares may move off ``target_cells``: every cell is still searched exactly once.
 
     Raises PlanningError when there is nothing to plan for: no robot, duplicate ids, or no robot able to
     reach any cell to search. Cells no robot can reach are returned in ``unreachable``; cells beyond the
@@ -703,6 +709,20 @@ def plan_coverage(
         if new_t < old_t:
             owner, paths = kept.owner, [list(p) for p in kept.paths]
             notes.append("kept each robot's remaining cells; split the orphaned cells by remaining time")
+    if previous is not None and k > 1 and not trimming and len(trav) == 1:
+        # A re-plan's regions need not be connected: cut the walks elsewhere where that ends them sooner.
+        ((mask,),) = (tuple(trav.values()),)
+        ((mask_nbrs,),) = (tuple(nbrs.values()),)
+        exchanged = exchange_walks(
+            paths,
+            np.where(cover & (owner >= 0), owner, -1).astype(np.int32),
+            rates,
+            mask,
+            mask_nbrs,
+            lambda path, region: shorten_walk(path, region, mask, mask_nbrs, deep=False),
+            deadline=time.perf_counter() + _EXCHANGE_S,
+        )
+        owner, paths = exchanged.owner, [list(p) for p in exchanged.paths]
     # Only the slowest walk sets the makespan: search it harder (large maps: at all), then whichever is
     # slowest next, until the slowest one has been searched. Done after choosing between a fresh split and
     # the keep-your-own one, so that only the winner pays for it.

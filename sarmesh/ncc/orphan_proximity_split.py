@@ -26,7 +26,7 @@ from sarmesh.ncc.region_split import tune_voronoi
 from sarmesh.ncc.remaining_split import RemainingSplit
 
 _TIE_WEIGHT = 0.05  # straight-line term breaking ties between step counts
-_ROUNDS = 3  # sizing rounds, each re-sized by the revisits of the best round's walks (halved after an overshoot)
+_ROUNDS = 2  # sizing rounds, each re-sized by the revisits of the best round's walks (halved after an overshoot)
 Walker = Callable[[npt.NDArray[np.bool_], Cell], list[Cell]]
 Polisher = Callable[[list[Cell], npt.NDArray[np.bool_]], list[Cell]]
 

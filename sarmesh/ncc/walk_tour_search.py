@@ -516,3 +516,12 @@ def shorten_walk(
     if len(out) >= len(walk):
         return walk
     return [divmod(v, w) for v in out]
+
+
+StepMetric = _Metric
+"""Step distances between a fixed list of cells (flat indices), for other walk searches (node ids = positions)."""
+
+
+def path_between(src: int, dst: int, nbrs: list[tuple[int, ...]]) -> list[int]:
+    """Flat cells after ``src`` up to and including ``dst`` on a BFS-shortest path over ``nbrs``."""
+    return _path(src, dst, nbrs)

@@ -15,6 +15,7 @@ from sarmesh.ncc.orphan_proximity_split import split_orphans_by_proximity
 from sarmesh.ncc.path_cover_walk import grid_neighbours
 from sarmesh.ncc.remaining_split import split_remaining
 from sarmesh.ncc.tree_partition import tree_partition
+from sarmesh.ncc.walk_exchange import ExchangedWalks, exchange_walks
 from sarmesh.ncc.walk_tour_search import shorten_walk
 from tests.ncc import maps
 
@@ -190,3 +191,73 @@ def test_remaining_split_cuts_a_lost_robots_walk() -> None:
     # An order that misses orphaned cells is ignored rather than trusted.
     partial = split_remaining(free, own, starts, (1.0, 1.0), free, walk, None, orphan_orders=[lost[:20]])
     assert partial is not None and np.array_equal(partial.owner >= 0, free)
+
+
+def walks_of(owner: np.ndarray, trav: np.ndarray, starts: list[Cell]) -> list[list[Cell]]:
+    nb = grid_neighbours(trav)
+    return [cover_walk(owner == i, trav, s, nb) for i, s in enumerate(starts)]
+
+
+def assert_exchanged(ex: ExchangedWalks, owner: np.ndarray, trav: np.ndarray, starts: list[Cell]) -> None:
+    assert ((ex.owner >= 0) == (owner >= 0)).all(), "the same cells are covered, each by exactly one walk"
+    for i, path in enumerate(ex.paths):
+        assert_walk(path, starts[i], ex.owner == i, trav)
+
+
+def test_exchange_hands_far_cells_to_the_walk_that_ends_next_to_them() -> None:
+    # Robot 0 holds the left third and a strip on robot 1's far side; robot 1 the middle. Robot 0 walks
+    # across robot 1's region to reach its strip; cut elsewhere, robot 1 takes the strip next to its end.
+    trav = np.ones((8, 24), dtype=bool)
+    owner = np.full(trav.shape, 1, dtype=np.int32)
+    owner[:, :8] = 0
+    owner[:, 20:] = 0
+    starts: list[Cell] = [(0, 0), (0, 8)]
+    paths = walks_of(owner, trav, starts)
+    before = max(len(p) for p in paths)
+    nb = grid_neighbours(trav)
+    ex = exchange_walks(paths, owner, [1.0, 1.0], trav, nb, lambda p, r: shorten_walk(p, r, trav, nb))
+    assert_exchanged(ex, owner, trav, starts)
+    after = max(len(p) for p in ex.paths)
+    assert after < before
+    assert after <= int((owner >= 0).sum()) // 2 + 12, (before, after)
+
+
+def test_exchange_lets_a_walk_keep_cells_it_crosses() -> None:
+    # Robot 1 owns a column robot 0 must cross to reach the rest of its own cells; robot 0 keeps it.
+    trav = np.ones((4, 9), dtype=bool)
+    trav[1:, 4] = False
+    owner = np.zeros(trav.shape, dtype=np.int32)
+    owner[0, 4] = 1
+    owner[:, 5:] = 1
+    owner[:, 7:] = 0
+    owner[~trav] = -1
+    starts: list[Cell] = [(3, 0), (3, 5)]
+    paths = walks_of(owner, trav, starts)
+    nb = grid_neighbours(trav)
+    ex = exchange_walks(paths, owner, [1.0, 1.0], trav, nb)
+    assert_exchanged(ex, owner, trav, starts)
+    assert sum(len(p) for p in ex.paths) < sum(len(p) for p in paths)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_exchange_never_lengthens_the_makespan(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    trav = largest_piece(maps.blocks(24, 0.17, seed) == 0)
+    cells = np.argwhere(trav)
+    starts = [as_cell(cells[j]) for j in rng.choice(len(cells), size=3, replace=False)]
+    # Regions by nearest random centre (not connected walks: stripes of covered ground in between).
+    centres = cells[rng.choice(len(cells), size=6, replace=False)]
+    near = np.argmin(np.abs(cells[:, None, :] - centres[None, :, :]).sum(axis=2), axis=1) % 3
+    owner = np.full(trav.shape, -1, dtype=np.int32)
+    keep = rng.random(len(cells)) < 0.8
+    owner[cells[keep, 0], cells[keep, 1]] = near[keep]
+    for i, s in enumerate(starts):
+        if owner[s] >= 0:
+            owner[s] = i
+    rates = [1.0, 2.0, 1.5]
+    paths = walks_of(owner, trav, starts)
+    nb = grid_neighbours(trav)
+    ex = exchange_walks(paths, owner, rates, trav, nb, lambda p, r: shorten_walk(p, r, trav, nb, deep=False))
+    assert_exchanged(ex, owner, trav, starts)
+    span = max(len(p) / r for p, r in zip(paths, rates, strict=True))
+    assert max(len(p) / r for p, r in zip(ex.paths, rates, strict=True)) <= span
