@@ -227,7 +227,9 @@ class MissionState:
         """Plan the uncovered cells for the current fleet and issue new versions. The old plan stays on failure."""
         if not self.fleet:
             raise PlanningError("no robot in the fleet")
-        plan = plan_coverage(self.mission, list(self.fleet.values()), covered=self.covered)
+        # The plan being replaced lets survivors keep their own uncovered cells and share out only the orphans
+        # (the drop-out re-plan the planner benchmark measures); a newcomer makes it a full re-split.
+        plan = plan_coverage(self.mission, list(self.fleet.values()), covered=self.covered, previous=self.plan)
         self.plan_seq += 1
         plan_id = f"plan-{self.plan_seq}-{uuid.uuid4().hex[:8]}"
         now = _now_ms()
