@@ -165,3 +165,17 @@ def test_autopilot_link_loss_and_recovery(scheme: str) -> None:
                 assert stats.reconnects >= 1
     finally:
         sim.stop()
+
+
+def test_payload_gripper_and_servo_over_mavlink(link: MavlinkLink) -> None:
+    mark = link.text_mark()
+    # ArduCopter ships with the gripper off: the command is refused, not silently ignored.
+    with pytest.raises(CommandRejectedError, match="MAV_CMD_DO_GRIPPER"):
+        link.gripper(release=True)
+    link.set_param("GRIP_ENABLE", 1)
+    link.gripper(release=True)
+    said = link.texts_since(mark, wait_s=2.0, match=lambda t: "Gripper" in t.text)
+    assert [t.text for t in said] == ["Gripper load released"]
+    link.set_servo(9, 1900)  # accepted by the autopilot (a COMMAND_ACK ACCEPTED, or this raises)
+    with pytest.raises(CommandRejectedError, match="servo must be 1..16"):
+        link.set_servo(17, 1900)
