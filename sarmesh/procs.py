@@ -168,6 +168,19 @@ class ProcessGroup:
         self.close()
 
 
+def ncc_toml(
+    mission: str, listen: str, db: str, *, area: str = "area.map", cell_size_m: float = 1.0, extra: str = ""
+) -> str:
+    """A minimal NCC config: router on one loopback endpoint, multicast off, a 2 s lease, quick re-joins and
+    map flushes, the store at ``db``; ``extra`` is appended TOML (``[panel]``, ``[ncc]`` keys must not repeat)."""
+    return (
+        f'[mission]\nid = "{mission}"\narea = "{area}"\ncell_size_m = {cell_size_m}\n\n'
+        f'[zenoh]\nmode = "router"\nlisten = ["{listen}"]\nmulticast = false\nlease_ms = 2000\nretry_max_ms = 300\n\n'
+        f'[store]\npath = "{db}"\nsynchronous = "NORMAL"\n\n'
+        f"[ncc]\njoin_wait_s = 1.0\nmap_flush_s = 0.1\n\n{extra}"
+    )
+
+
 def agent_toml(
     mission: str,
     robot_id: str,

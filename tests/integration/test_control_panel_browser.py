@@ -23,7 +23,7 @@ from sarmesh.middleware.registry import Registry, RobotEntry
 from sarmesh.middleware.session import Session
 from sarmesh.ncc.panel_auth import add_operator
 from sarmesh.ncc.store import MissionStore
-from sarmesh.procs import ProcessGroup, agent_toml, endpoint, free_port
+from sarmesh.procs import ProcessGroup, agent_toml, endpoint, free_port, ncc_toml
 from sarmesh.schemas.detections import Detection3D
 from sarmesh.security import certs
 
@@ -69,11 +69,12 @@ def test_operator_drives_the_mission_from_a_real_browser(
     ncc_port = free_port()
     cfg = procs.write(
         "ncc.toml",
-        f'[mission]\nid = "{mission}"\narea = "area.map"\ncell_size_m = 1.0\n\n'
-        f'[zenoh]\nmode = "router"\nlisten = ["{endpoint(ncc_port)}"]\nmulticast = false\nlease_ms = 2000\n'
-        f"retry_max_ms = 300\n\n"
-        f'[store]\npath = "{db}"\nsynchronous = "NORMAL"\n\n[ncc]\njoin_wait_s = 1.0\nmap_flush_s = 0.1\n\n'
-        f'[panel]\nlisten = "127.0.0.1:0"\noperators = "operators.toml"\n',
+        ncc_toml(
+            mission,
+            endpoint(ncc_port),
+            str(db),
+            extra='[panel]\nlisten = "127.0.0.1:0"\noperators = "operators.toml"\n',
+        ),
     )
     ncc = procs.start("ncc", ["ncc", "--config", str(cfg)])
     line = ncc.wait_for("ncc up", 30.0)
@@ -200,11 +201,13 @@ def test_operator_uses_the_panel_over_https(procs: ProcessGroup, mission: str) -
     db = procs.dir / "mission.sqlite"
     cfg = procs.write(
         "ncc.toml",
-        f'[mission]\nid = "{mission}"\narea = "area.map"\ncell_size_m = 1.0\n\n'
-        f'[zenoh]\nmode = "router"\nlisten = ["{endpoint(free_port())}"]\nmulticast = false\n\n'
-        f'[store]\npath = "{db}"\nsynchronous = "NORMAL"\n\n'
-        '[panel]\nlisten = "127.0.0.1:0"\noperators = "operators.toml"\n'
-        'certificate = "pki/ncc.pem"\nprivate_key = "pki/ncc.key"\n',
+        ncc_toml(
+            mission,
+            endpoint(free_port()),
+            str(db),
+            extra='[panel]\nlisten = "127.0.0.1:0"\noperators = "operators.toml"\n'
+            'certificate = "pki/ncc.pem"\nprivate_key = "pki/ncc.key"\n',
+        ),
     )
     ncc = procs.start("ncc", ["ncc", "--config", str(cfg)])
     line = ncc.wait_for("ncc up", 30.0)

@@ -21,7 +21,7 @@ from sarmesh.middleware import keys
 from sarmesh.middleware.session import Session
 from sarmesh.ncc import grid_layers
 from sarmesh.ncc.store import MissionStore
-from sarmesh.procs import Child, ProcessGroup, agent_toml, endpoint, free_port
+from sarmesh.procs import Child, ProcessGroup, agent_toml, endpoint, free_port, ncc_toml
 from sarmesh.schemas.detections import Detection3D, DetectionAck
 from sarmesh.schemas.geometry import Cell
 from sarmesh.schemas.ncc import CoverageAssignment, MapLayerDelta, MapLayerSnapshot
@@ -124,10 +124,7 @@ def test_ncc_mission_survives_robot_and_ncc_loss(
     ncc_port = free_port()
     cfg = procs.write(
         "ncc.toml",
-        f'[mission]\nid = "{mission}"\narea = "area.map"\ncell_size_m = 1.0\n\n'
-        f'[zenoh]\nmode = "router"\nlisten = ["{endpoint(ncc_port)}"]\nmulticast = false\nlease_ms = 2000\n'
-        f"retry_max_ms = 300\n\n"
-        f'[store]\npath = "{db}"\n\n[ncc]\njoin_wait_s = 1.0\nmap_flush_s = 0.1\n',
+        ncc_toml(mission, endpoint(ncc_port), str(db)),
     )
     env = {"SARMESH_LOG": "INFO"}
 
