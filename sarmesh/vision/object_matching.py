@@ -19,7 +19,7 @@ from scipy.optimize import linear_sum_assignment
 
 from sarmesh.vision._types import F64Array
 from sarmesh.vision.calibration import StereoCalibration
-from sarmesh.vision.turning_function import TurningFunction, curve_candidates, distance_curves
+from sarmesh.vision.turning_function import TurningFunction, curve_candidates, distance_curves_offsets
 
 if TYPE_CHECKING:
     from sarmesh.vision.rig_geometry import RigGeometry
@@ -59,7 +59,7 @@ def pair_depths(calib: StereoCalibration, uv_left: F64Array, uv_right: F64Array)
     from sarmesh.vision.triangulation import triangulate
 
     n, m = len(uv_left), len(uv_right)
-    a = np.repeat(uv_left, m, axis=0)
+    a = uv_left.repeat(m, axis=0)
     b = np.tile(uv_right, (n, 1))
     try:
         X = triangulate(calib.left, calib.right, a, b)
@@ -174,7 +174,7 @@ def match_samples(
         epi = rig.epipolar_all(left_centroids, right_centroids)
     else:
         epi = epipolar_distances(calib, left_centroids, right_centroids)
-    ii, jj = np.nonzero(epi <= epipolar_tol_px)
+    ii, jj = (epi <= epipolar_tol_px).nonzero()
     if len(ii) == 0:
         return none
     if rig is not None:
@@ -190,10 +190,9 @@ def match_samples(
     A, B = left_samples[ii], right_samples[jj]
     fa = None if left_spectra is None else left_spectra[ii]
     fb = None if right_spectra is None else right_spectra[jj]
-    curves = distance_curves(A, B, fa, fb)
+    curves, offset = distance_curves_offsets(A, B, fa, fb)
     cands = curve_candidates(curves)
     dist, shift = cands.distance[cands.best], cands.shift[cands.best]
-    offset = A.mean(1) - B.mean(1)
     good = dist <= max_distance
     if not good.any():
         return none
@@ -202,7 +201,7 @@ def match_samples(
     cost[ii[good], jj[good]] = dist[good] + 0.05 * (epi[ii[good], jj[good]] / epipolar_tol_px) ** 2
     rows, cols = linear_sum_assignment(cost)
     slot = np.full((n, m), -1, np.int64)
-    slot[ii[good], jj[good]] = np.nonzero(good)[0]
+    slot[ii[good], jj[good]] = good.nonzero()[0]
     picked = slot[rows, cols]
     picked = picked[picked >= 0]
     # Candidates of the picked pairs, renumbered in match order (picked rises, so they stay sorted).

@@ -17,19 +17,25 @@ from sarmesh.vision._types import F64Array
 from sarmesh.vision.calibration import StereoCalibration
 from sarmesh.vision.camera import PinholeCamera
 
+# Symmetric 3x3 matrices as their 9 entries row-major (a b c / b d e / c e f): the six distinct
+# cofactors A = d·f − e·e, B = c·e − b·f, C = b·e − c·d, D = a·f − c·c, E = b·c − a·e, F = a·d − b·b
+# are _P·_Q − _R·_S by entry index, and _FULL lays them out as the full adjugate.
+_P = np.array([4, 2, 1, 0, 1, 0])
+_Q = np.array([8, 5, 5, 8, 2, 4])
+_R = np.array([5, 1, 2, 2, 0, 1])
+_S = np.array([5, 8, 4, 2, 5, 1])
+_FULL = np.array([0, 1, 2, 1, 3, 4, 2, 4, 5])
 
-def _adjugate_inverse(M: F64Array) -> tuple[F64Array, F64Array]:
-    """Inverses of symmetric 3x3 matrices (N, 3, 3) by the adjugate, and their determinants (N,)."""
-    a, b, c = M[:, 0, 0], M[:, 0, 1], M[:, 0, 2]
-    d, e, f = M[:, 1, 1], M[:, 1, 2], M[:, 2, 2]
-    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
-    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
-    det = a * A + b * B + c * C
-    inv = np.empty_like(M)
-    inv[:, 0, 0], inv[:, 0, 1], inv[:, 0, 2] = A, B, C
-    inv[:, 1, 0], inv[:, 1, 1], inv[:, 1, 2] = B, D, E
-    inv[:, 2, 0], inv[:, 2, 1], inv[:, 2, 2] = C, E, F
-    return inv, det
+
+def _cofactors(Mt: F64Array) -> tuple[F64Array, F64Array]:
+    """Cofactors (6, N) and determinants (N,) of symmetric 3x3 matrices given entry-major, ``Mt`` (9, N):
+    a few whole-row operations instead of dozens of strided ones (N is small on the hot path)."""
+    cof = Mt[_P] * Mt[_Q]
+    cof -= Mt[_R] * Mt[_S]
+    det = Mt[0] * cof[0]
+    det += Mt[1] * cof[1]
+    det += Mt[2] * cof[2]
+    return cof, det
 
 
 class _View:
@@ -109,16 +115,20 @@ class RigGeometry:
         feats[:, 5:7] = self.views[1].normalised(uv_right)
         np.multiply(feats[:, 1:3], feats[:, 1:3], out=feats[:, 3:5])
         np.multiply(feats[:, 5:7], feats[:, 5:7], out=feats[:, 7:9])
-        normal = feats @ self._tri  # (n, 12): AᵀA row-major, then AᵀB
-        AtA = normal[:, :9].reshape(n, 3, 3)
-        inv, det = _adjugate_inverse(AtA)
-        scale = np.abs(normal[:, :9]).max(axis=1) ** 3
+        normal = (feats @ self._tri).T.copy()  # (12, n): AᵀA row-major, then AᵀB
+        cof, det = _cofactors(normal[:9])
+        scale = np.maximum.reduce(np.abs(normal[:9]), axis=0) ** 3
         bad = np.abs(det) <= 1e-12 * scale
         if bad.any():
             if strict:
                 raise VisionError("degenerate triangulation (rays parallel: zero baseline or points at infinity)")
             det = np.where(bad, np.nan, det)
-        return np.asarray(np.einsum("nij,nj->ni", inv, normal[:, 9:]) / det[:, None], np.float64)
+        # M = adj(AᵀA) AᵀB / det, summed over j in order as a row-by-row product would.
+        adj = cof[_FULL].reshape(3, 3, n)
+        adj *= normal[None, 9:]
+        out = np.add.reduce(adj, axis=1)
+        out /= det
+        return np.ascontiguousarray(out.T)
 
     def depths_all(self, uv_left: F64Array, uv_right: F64Array) -> F64Array:
         """Left-camera depth (m) of every (left, right) combination, (n, m); NaN where degenerate."""
@@ -131,7 +141,7 @@ class RigGeometry:
         n = len(points_m)
         cam = (points_m @ self._R_both_T + self._t_both).reshape(n, 2, 3)  # both views' camera coordinates
         z = cam[:, :, 2:]
-        if np.any(z <= 0):
+        if (z <= 0).any():
             raise VisionError("cannot compute covariance for a point behind a camera")
         q = cam[:, :, :2] / z  # (n, view, axis): x, y normalised
         # Features (n, view, axis, power): w, w·q, w·q² with w = (f/z)² per view and axis.
@@ -139,7 +149,8 @@ class RigGeometry:
         np.divide(self._f2, z * z, out=feats[..., 0])
         np.multiply(feats[..., 0], q, out=feats[..., 1])
         np.multiply(feats[..., 1], q, out=feats[..., 2])
-        JtJ = (feats.reshape(n, 12) @ self._cov).reshape(-1, 3, 3)
-        inv, det = _adjugate_inverse(JtJ)
-        inv *= (sigma_px**2 / det)[:, None, None]
-        return np.asarray(inv, np.float64)
+        JtJ = (feats.reshape(n, 12) @ self._cov).T.copy()  # (9, n)
+        cof, det = _cofactors(JtJ)
+        inv = cof[_FULL]
+        inv *= sigma_px**2 / det
+        return np.ascontiguousarray(inv.T).reshape(n, 3, 3)

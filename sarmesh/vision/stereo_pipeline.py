@@ -125,7 +125,7 @@ class ImageObjects:
         per = self.perimeters.tolist()
         ids = self.pattern_ids
         if ids is None:
-            ids = np.arange(len(self.lam)) - np.repeat(self.pattern_starts, self.pattern_counts)
+            ids = np.arange(len(self.lam)) - self.pattern_starts.repeat(self.pattern_counts)
         for k, (s, c) in enumerate(zip(self.pattern_starts.tolist(), self.pattern_counts.tolist(), strict=True)):
             v = slice(s, s + c)
             out.append(TurningFunction(self.lam[v], self.kappa[v], self.samples[k], per[k], ids[v]))
@@ -157,6 +157,10 @@ class StereoResult:
     timings: dict[str, float] = field(default_factory=dict)
 
 
+#: Where the shift check probes each right polygon: 16 points spread evenly along its arc length.
+_PROBE = np.arange(16) / 16
+
+
 @dataclass(frozen=True)
 class _Knots:
     """Closed polygons on one axis for :func:`_along`: polygon k's vertex at arc length λ sits at k + λ,
@@ -169,9 +173,9 @@ class _Knots:
     @staticmethod
     def of(verts: F64Array, lam: F64Array, counts: npt.NDArray[np.int64]) -> _Knots:
         k = len(counts)
-        ends = np.cumsum(counts)
+        ends = counts.cumsum()
         starts = ends - counts
-        owner = np.repeat(np.arange(k), counts)
+        owner = np.arange(k).repeat(counts)
         pos = np.arange(len(verts)) + owner
         x = np.empty(len(verts) + k)
         uv = np.empty((len(verts) + k, 2))
@@ -192,7 +196,7 @@ def _along(knots: _Knots, at: F64Array) -> F64Array:
 
 def _ranges(starts: npt.NDArray[np.int64], counts: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
     """The indices starts[0] .. starts[0]+counts[0]-1, starts[1] .., concatenated."""
-    ends = np.cumsum(counts)
+    ends = counts.cumsum()
     return np.asarray(np.arange(int(ends[-1]) if len(ends) else 0) + np.repeat(starts - (ends - counts), counts))
 
 
@@ -224,21 +228,28 @@ class _Segmented:
 def _border_stats(points: I32Array, lengths: npt.NDArray[np.int64]) -> tuple[F64Array, F64Array, I32Array, I32Array]:
     """Area (px², as ``cv2.moments`` of the chain), centroid (x, y), and bounding box min and max corners
     of each closed chain in ``points``, from one pass over all of them (Green's theorem)."""
-    ends = np.cumsum(lengths)
+    ends = lengths.cumsum()
     starts = ends - lengths
-    p = points.astype(np.int64)
-    nxt = np.empty_like(p)
-    nxt[:-1] = p[1:]
-    nxt[ends - 1] = p[starts]
-    cross = p[:, 0] * nxt[:, 1] - nxt[:, 0] * p[:, 1]
-    terms = np.empty((len(p), 3), np.int64)
-    terms[:, 0] = cross
-    np.multiply(p[:, 0] + nxt[:, 0], cross, out=terms[:, 1])
-    np.multiply(p[:, 1] + nxt[:, 1], cross, out=terms[:, 2])
-    sums = np.add.reduceat(terms, starts, axis=0).astype(np.float64)  # exact: integers far below 2^53
-    area2 = sums[:, 0]
+    n = len(points)
+    # x, y and each point's successor along its chain (wrapping per chain) as contiguous int64 rows:
+    # every product and the per-chain sums (along the long axis) run over contiguous memory.
+    c = np.empty((4, n), np.int64)
+    c[:2] = points.T
+    c[2:, :-1] = c[:2, 1:]
+    c[2:, ends - 1] = c[:2, starts]
+    x, y, nx, ny = c
+    terms = np.empty((3, n), np.int64)
+    cross = terms[0]
+    np.multiply(x, ny, out=cross)
+    cross -= nx * y
+    np.add(x, nx, out=terms[1])
+    terms[1] *= cross
+    np.add(y, ny, out=terms[2])
+    terms[2] *= cross
+    sums = np.add.reduceat(terms, starts, axis=1).astype(np.float64)  # exact: integers far below 2^53
+    area2 = sums[0]
     with np.errstate(invalid="ignore", divide="ignore"):
-        centroids = sums[:, 1:] / (3.0 * area2[:, None])
+        centroids = np.ascontiguousarray((sums[1:] / (3.0 * area2)).T)
     return np.abs(area2) * 0.5, centroids, np.minimum.reduceat(points, starts), np.maximum.reduceat(points, starts)
 
 
@@ -332,15 +343,15 @@ class StereoPipeline:
             image = np.repeat(np.arange(len(found)), per_image)
             per_image = np.bincount(image[keep], minlength=len(found))
             borders = [b for b, k in zip(borders, keep.tolist(), strict=True) if k]
-            points = points[np.repeat(keep, lengths)]
+            points = points[keep.repeat(lengths)]
             lengths, areas, centroids, mins, maxs = lengths[keep], areas[keep], centroids[keep], mins[keep], maxs[keep]
         lo, hi = mins.astype(np.int64), maxs.astype(np.int64)
         if any(f.offset is not None for f in found):
             # ROI coordinates back to image coordinates.
             offs = np.array([f.offset or (0, 0) for f in found], np.int32)
-            per_border = np.repeat(offs, per_image, axis=0)
+            per_border = offs.repeat(per_image, axis=0)
             borders = [b + o for b, o in zip(borders, per_border, strict=True)]
-            points = points + np.repeat(per_border, lengths, axis=0)
+            points = points + per_border.repeat(lengths, axis=0)
             centroids = centroids + per_border
             lo, hi = lo + per_border.astype(np.int64), hi + per_border.astype(np.int64)
         return _Segmented(borders, points, lengths, per_image, areas, centroids, lo, hi)
@@ -352,16 +363,16 @@ class StereoPipeline:
         if not borders:
             return [_empty_objects() for _ in per_image]
         lengths = seg.lengths
-        offsets = np.cumsum(lengths) - lengths
+        offsets = lengths.cumsum() - lengths
         flat = FlatBorders(seg.points, offsets, lengths, np.repeat(np.arange(len(per_image)), per_image))
         fp = polygonize_flat(flat, borders, self.config.eps_px)
-        vstarts = np.cumsum(fp.counts) - fp.counts
+        vstarts = fp.counts.cumsum() - fp.counts
         nb = len(borders)
         three = fp.counts >= 3
         if three.all():
             ft = turning_flat(fp.refined, fp.counts)
         else:
-            ft = turning_flat(fp.refined[np.repeat(three, fp.counts)], fp.counts[three])
+            ft = turning_flat(fp.refined[three.repeat(fp.counts)], fp.counts[three])
         if three.all() and ft.good.all():
             # The common case: every polygon has its pattern, computed from all its refined vertices.
             keep = np.ones(nb, np.bool_)
@@ -373,27 +384,35 @@ class StereoPipeline:
         # Split the batch by image: borders, polygons and patterns are all in image order.
         out = []
         b0 = p0 = 0
-        vcum = np.concatenate([[0], np.cumsum(fp.counts)])
-        pcum = np.concatenate([[0], np.cumsum(pcounts)])
+        vcum = np.concatenate([[0], fp.counts.cumsum()])
+        pcum = np.concatenate([[0], pcounts.cumsum()])
+        vcum_l, pcum_l, offs_l, ends_l = vcum.tolist(), pcum.tolist(), offsets.tolist(), (offsets + lengths).tolist()
+        boxes = np.empty((nb, 4), np.int64)
+        boxes[:, :2] = seg.mins
+        boxes[:, 2:] = seg.maxs - seg.mins + 1
+        every = bool(keep.all())
         for nbi in per_image.tolist():
-            kb = keep[b0 : b0 + nbi]
-            nk = int(kb.sum())
+            bsel: slice | npt.NDArray[np.intp]
+            if every:
+                # Every border has its pattern (the usual case): each image's objects are one slice.
+                nk = nbi
+                bsel = slice(b0, b0 + nbi)
+            else:
+                kb = keep[b0 : b0 + nbi]
+                nk = int(kb.sum())
+                bsel = kb.nonzero()[0] + b0
             if nk == 0:
                 out.append(_empty_objects(samples.shape[1]))
                 b0 += nbi
                 continue
-            bsel = np.nonzero(kb)[0] + b0
-            v_lo, v_hi = int(vcum[b0]), int(vcum[b0 + nbi])
-            q_lo, q_hi = int(pcum[p0]), int(pcum[p0 + nk])
-            pt_lo = int(offsets[b0])
-            pt_hi = int(offsets[b0 + nbi - 1] + lengths[b0 + nbi - 1])
-            boxes = np.empty((nk, 4), np.int64)
-            boxes[:, :2] = seg.mins[bsel]
-            boxes[:, 2:] = seg.maxs[bsel] - boxes[:, :2] + 1
+            v_lo, v_hi = vcum_l[b0], vcum_l[b0 + nbi]
+            q_lo, q_hi = pcum_l[p0], pcum_l[p0 + nk]
+            pt_lo = offs_l[b0]
+            pt_hi = ends_l[b0 + nbi - 1]
             pstart = pcum[p0 : p0 + nk] - q_lo
             out.append(
                 ImageObjects(
-                    seg.centroids[bsel], seg.areas[bsel], boxes,
+                    seg.centroids[bsel], seg.areas[bsel], boxes[bsel],
                     seg.points[pt_lo:pt_hi], offsets[bsel] - pt_lo, lengths[bsel],
                     fp.index[v_lo:v_hi], fp.vertices[v_lo:v_hi], fp.refined[v_lo:v_hi],
                     vstarts[bsel] - v_lo, fp.counts[bsel],
@@ -415,8 +434,8 @@ class StereoPipeline:
     ]:  # fmt: skip
         """Patterns when some polygons are slivers (< 3 vertices) or degenerate: those get the exact
         per-polygon :func:`turning_function` of their refined (else pixel) vertices, or are dropped."""
-        vcum = np.concatenate([[0], np.cumsum(fp.counts)]).tolist()
-        tcum = np.concatenate([[0], np.cumsum(fp.counts[three])]).tolist()
+        vcum = np.concatenate([[0], fp.counts.cumsum()]).tolist()
+        tcum = np.concatenate([[0], fp.counts[three].cumsum()]).tolist()
         keep = np.zeros(len(fp.counts), np.bool_)
         lam, kappa, uv, counts, ids, samples, per = [], [], [], [], [], [], []
         t = 0
@@ -541,23 +560,24 @@ class StereoPipeline:
             km, sm = k_idx[multi], shifts[multi]
             ka = _Knots.of(uv_all_a, lam_a, count_a)
             kb = _Knots.of(uv_all_b, lam_b, count_b)
-            n_probe = 16
-            probe = np.arange(n_probe) / n_probe
+            n_probe = len(_PROBE)
+            probe = _PROBE
             qb = (km[:, None] + probe[None, :]).reshape(-1)
             qa = (km[:, None] + (probe[None, :] + sm[:, None]) % 1.0).reshape(-1)
             # The median of the 16 probe distances (the middle two after a sort: np.median is slower).
-            dist = np.sort(self.rig.epipolar_paired(_along(ka, qa), _along(kb, qb)).reshape(-1, n_probe), axis=1)
+            dist = self.rig.epipolar_paired(_along(ka, qa), _along(kb, qb)).reshape(-1, n_probe)
+            dist.sort(axis=1)
             err = np.zeros(len(k_idx))
             err[multi] = 0.5 * (dist[:, n_probe // 2 - 1] + dist[:, n_probe // 2])
             order = np.lexsort((err, k_idx))
-            first = order[np.searchsorted(k_idx[order], np.arange(k))]
+            first = order[k_idx[order].searchsorted(np.arange(k))]
             shifts, offsets = shifts[first], offsets[first]
         cands = vertex_candidates_flat(
             lam_a, a.kappa[rows_a], count_a, lam_b, b.kappa[rows_b], count_b,
             shifts, offsets, tol_arc=cfg.tol_arc, tol_turn=cfg.tol_turn,
         )  # fmt: skip
-        start_a = np.cumsum(count_a) - count_a
-        start_b = np.cumsum(count_b) - count_b
+        start_a = count_a.cumsum() - count_a
+        start_b = count_b.cumsum() - count_b
         uv_a = uv_all_a[start_a[cands.pair] + cands.ia]
         uv_b = uv_all_b[start_b[cands.pair] + cands.jb]
         # Centroids and candidate vertices in one batch: the per-call overhead dominates at this size.
@@ -578,7 +598,9 @@ class StereoPipeline:
         fit = (epi <= cfg.pair_epipolar_tol_px) & near
         extra = np.where(fit, (epi / cfg.pair_epipolar_tol_px) ** 2, np.inf)
         pick = assign_greedy(cands, extra)
-        pairs = np.stack([cands.ia[pick], cands.jb[pick]], 1)
+        pairs = np.empty((len(pick), 2), np.int64)
+        pairs[:, 0] = cands.ia[pick]
+        pairs[:, 1] = cands.jb[pick]
         return _Paired(matches, cands.pair[pick], pairs, uv_a[pick], uv_b[pick], pts[pick], centres)
 
     def _triangulate(self, a: ImageObjects, b: ImageObjects, paired: _Paired) -> list[StereoObject]:
@@ -593,7 +615,7 @@ class StereoPipeline:
         enough = np.bincount(paired.owner, minlength=nc) >= cfg.min_pairs
         good = enough[paired.owner]
         pairs, uv_a, uv_b, pts = paired.pairs[good], paired.uv_a[good], paired.uv_b[good], paired.points_m[good]
-        cuts = np.searchsorted(paired.owner[good], np.arange(nc + 1)).tolist()
+        cuts = paired.owner[good].searchsorted(np.arange(nc + 1)).tolist()
         out = []
         for k, (i, j, d) in enumerate(
             zip(matches.left.tolist(), matches.right.tolist(), matches.distance.tolist(), strict=True)

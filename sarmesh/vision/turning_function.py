@@ -60,7 +60,7 @@ def turning_function(vertices: F64Array, n_samples: int = N_SAMPLES) -> TurningF
     keep = length > 1e-9
     if keep.sum() < 3:
         raise VisionError("polygon is degenerate (fewer than 3 non-zero edges)")
-    ids = np.nonzero(keep)[0].astype(np.int64)
+    ids = keep.nonzero()[0].astype(np.int64)
     if not keep.all():
         v = v[keep]
         edges = np.roll(v, -1, axis=0) - v
@@ -74,8 +74,8 @@ def turning_function(vertices: F64Array, n_samples: int = N_SAMPLES) -> TurningF
     if total < 0:
         turn = -turn
     perimeter = float(length.sum())
-    lam = np.concatenate([[0.0], np.cumsum(length[:-1])]) / perimeter
-    kappa = np.concatenate([[0.0], np.cumsum(turn[1:])])
+    lam = np.concatenate([[0.0], length[:-1].cumsum()]) / perimeter
+    kappa = np.concatenate([[0.0], turn[1:].cumsum()])
     return TurningFunction(lam, kappa, _bin_average(lam, kappa, n_samples), perimeter, ids)
 
 
@@ -160,15 +160,15 @@ def turning_functions_flat(
         return out
     # Polygons with fewer than three vertices are left out of the batch (and stay None).
     if not ok_poly.all():
-        keep = np.repeat(ok_poly, counts)
+        keep = ok_poly.repeat(counts)
         for k, r in zip(
-            np.nonzero(ok_poly)[0].tolist(), turning_functions_flat(V[keep], counts[ok_poly], n_samples), strict=True
+            ok_poly.nonzero()[0].tolist(), turning_functions_flat(V[keep], counts[ok_poly], n_samples), strict=True
         ):
             out[k] = r
         return out
     ft = turning_flat(V, counts, n_samples)
     ids = np.arange(int(counts.max()), dtype=np.int64)
-    bounds = np.concatenate([[0], np.cumsum(counts)]).tolist()
+    bounds = np.concatenate([[0], counts.cumsum()]).tolist()
     per = ft.perimeter.tolist()
     for k, good in enumerate(ft.good.tolist()):
         s, e = bounds[k], bounds[k + 1]
@@ -201,9 +201,9 @@ def turning_flat(V: F64Array, counts: npt.NDArray[np.int64], n_samples: int = N_
     if len(counts) == 0 or counts.min() < 3:
         raise VisionError("turning_flat needs at least one polygon, each of >= 3 vertices")
     p = len(counts)
-    ends_v = np.cumsum(counts)
+    ends_v = counts.cumsum()
     starts = ends_v - counts
-    owner = np.repeat(np.arange(p), counts)
+    owner = np.arange(p).repeat(counts)
     nxt = np.arange(1, len(V) + 1)
     nxt[ends_v - 1] = starts
     edges = V[nxt] - V
@@ -217,15 +217,19 @@ def turning_flat(V: F64Array, counts: npt.NDArray[np.int64], n_samples: int = N_
     turn += np.pi
     turn %= TWO_PI
     turn -= np.pi
-    sums = np.add.reduceat(np.stack([length, turn, (~(length > 1e-9)).astype(np.float64)]), starts, axis=1)
+    rows3 = np.empty((3, len(length)))
+    rows3[0] = length
+    rows3[1] = turn
+    rows3[2] = ~(length > 1e-9)
+    sums = np.add.reduceat(rows3, starts, axis=1)
     perimeter, total = sums[0], sums[1]
     good = (sums[2] == 0) & (np.abs(np.abs(total) - TWO_PI) < 1e-6)  # NaN counts as degenerate
     turn *= np.sign(total)[owner]
-    cum = np.cumsum(length)
+    cum = length.cumsum()
     cum -= length  # arc length before each vertex, global
     lam = (cum - cum[starts][owner]) / np.where(perimeter > 0, perimeter, 1.0)[owner]
     turn[starts] = 0.0
-    ck = np.cumsum(turn)
+    ck = turn.cumsum()
     kappa = ck - ck[starts][owner]
     # Bin averages for all polygons at once: polygon k lives on [k, k+1) of one global axis, and the
     # integral of κ keeps running across polygons so the knots stay continuous.
@@ -237,13 +241,14 @@ def turning_flat(V: F64Array, counts: npt.NDArray[np.int64], n_samples: int = N_
     ends = ends_v + np.arange(p)
     knot_x[ends] = np.arange(1.0, p + 1.0)
     knot_k[ends] = 0.0
-    widths = np.diff(knot_x, append=float(p))
+    widths = knot_x[1:] - knot_x[:-1]  # the last knot's width never enters the integral
     integral = np.empty(len(knot_x))
     integral[0] = 0.0
-    np.cumsum((knot_k * widths)[:-1], out=integral[1:])
+    widths *= knot_k[:-1]
+    widths.cumsum(out=integral[1:])
     grid = (np.arange(p)[:, None] + _unit_grid(n_samples)[None, :]).reshape(-1)
     at = np.interp(grid, knot_x, integral).reshape(p, n_samples + 1)
-    samples = np.diff(at, axis=1)
+    samples = at[:, 1:] - at[:, :-1]
     samples *= n_samples
     samples -= _ramp(n_samples)
     return FlatTurning(lam, kappa, samples, perimeter, good)
@@ -318,17 +323,29 @@ def distance_curves(
     """D(t) at every bin shift for the sample rows (A[k], B[k]): (K, N), one batched FFT (see module doc).
 
     ``fa``/``fb`` are the rows' ``np.fft.rfft`` if the caller has them already."""
+    return distance_curves_offsets(A, B, fa, fb)[0]
+
+
+def distance_curves_offsets(
+    A: F64Array,
+    B: F64Array,
+    fa: npt.NDArray[np.complex128] | None = None,
+    fb: npt.NDArray[np.complex128] | None = None,
+) -> tuple[F64Array, F64Array]:
+    """:func:`distance_curves`, and each pair's turn offset mean(A[k]) - mean(B[k]) (rad) (K,)."""
     n = A.shape[1]
     if fa is None:
         fa = np.fft.rfft(A, axis=1)
     if fb is None:
         fb = np.fft.rfft(B, axis=1)
     corr = np.fft.irfft(fa * np.conj(fb), n=n, axis=1)
-    ma, mb = A.mean(1), B.mean(1)
-    base = (A * A).mean(1) + (B * B).mean(1) - (ma - mb) ** 2
+    # Row means as sum / n: what ndarray.mean computes, without its Python-level wrapper.
+    offset = np.add.reduce(A, 1) / n
+    offset -= np.add.reduce(B, 1) / n
+    base = np.add.reduce(A * A, 1) / n + np.add.reduce(B * B, 1) / n - offset**2
     corr *= -2.0 / n
     corr += base[:, None]
-    return np.asarray(corr, np.float64)
+    return np.asarray(corr, np.float64), offset
 
 
 def curve_minima(d: F64Array) -> tuple[F64Array, F64Array]:
@@ -385,29 +402,33 @@ def curve_candidates(d: F64Array, *, slack: float = 0.05, max_candidates: int = 
     ring[:, 1:-1] = d
     ring[:, 0] = d[:, -1]
     ring[:, -1] = d[:, 0]  # each row with its wrap-around neighbours
-    is_min = (d <= ring[:, :-2]) & (d < ring[:, 2:])
-    best = np.where(is_min, d, np.inf).min(axis=1)
-    is_min &= _v_floor(d, ring[:, :-2], ring[:, 2:]) <= (best + slack + 0.5 * best)[:, None]
+    before, after = ring[:, :-2], ring[:, 2:]
+    is_min = d <= before
+    is_min &= d < after
+    best = np.minimum.reduce(np.where(is_min, d, np.inf), axis=1)
+    is_min &= _v_floor(d, before, after) <= (best + slack + 0.5 * best)[:, None]
     # Keep each pair's global minimum even on a perfectly flat curve.
     rows = np.arange(k_rows)
     is_min[rows, arg] = True
-    k, s = np.nonzero(is_min)
+    k, s = is_min.nonzero()
     if len(k) > k_rows and np.bincount(k).max() > max_candidates:
         # At most max_candidates per pair, the lowest first: rank the few minima within each pair.
         by_d = np.lexsort((d[k, s], k))
-        rank = np.arange(len(by_d)) - np.searchsorted(k[by_d], k[by_d])
+        rank = np.arange(len(by_d)) - k[by_d].searchsorted(k[by_d])
         keep = np.sort(by_d[rank < max_candidates])
         k, s = k[keep], s[keep]
-    flat = d.reshape(-1)
-    at = k * n + s
-    row0 = k * n
-    d0 = flat[at]
-    dm = flat[row0 + (s - 1) % n]
-    dp = flat[row0 + (s + 1) % n]
+    # Each minimum and its two neighbours from the wrapped rows: ring[k, s + 1] is d[k, s].
+    flat = ring.reshape(-1)
+    at = k * (n + 2) + s
+    dm = flat[at]
+    d0 = flat[at + 1]
+    dp = flat[at + 2]
     curv = dm - 2 * d0 + dp
-    frac = np.clip(np.where(curv > 1e-12, 0.5 * (dm - dp) / np.where(curv > 1e-12, curv, 1.0), 0.0), -0.5, 0.5)
+    frac = np.where(curv > 1e-12, 0.5 * (dm - dp) / np.where(curv > 1e-12, curv, 1.0), 0.0)
+    np.maximum(frac, -0.5, out=frac)
+    np.minimum(frac, 0.5, out=frac)
     dist = np.maximum(d0 - 0.25 * (dm - dp) * frac, 0.0)
     shift = ((s + frac) / n) % 1.0
     shift = np.where(shift >= 1.0, 0.0, shift)
-    first = np.searchsorted(at, rows * n + arg)
+    first = at.searchsorted(rows * (n + 2) + arg)
     return CurveCandidates(k.astype(np.int64), shift, dist, first.astype(np.int64))

@@ -43,7 +43,7 @@ def pair_vertices(
     ok = (dl < 1.0) & (dk < 1.0)
     if not ok.any():
         return np.zeros((0, 2), np.int64)
-    r, c = np.nonzero(ok)
+    r, c = ok.nonzero()
     score = dl[r, c] ** 2 + dk[r, c] ** 2
     used_a: set[int] = set()
     used_b: set[int] = set()
@@ -79,7 +79,7 @@ def pair_vertices_many(
         np.array([len(p.lam) for p in b], np.int64),
         shifts, offsets, tol_arc=tol_arc, tol_turn=tol_turn,
     )  # fmt: skip
-    cuts = np.searchsorted(owner, np.arange(K + 1)).tolist()
+    cuts = owner.searchsorted(np.arange(K + 1)).tolist()
     pairs = np.stack([ia, jb], 1)
     return [pairs[cuts[k] : cuts[k + 1]] for k in range(K)]
 
@@ -151,29 +151,45 @@ def vertex_candidates_flat(
     na, nb = np.asarray(count_a, np.int64), np.asarray(count_b, np.int64)
     va, vb = int(na.max()), int(nb.max())
 
-    def padded(values: F64Array, counts: npt.NDArray[np.int64], width: int) -> F64Array:
+    def layout(
+        counts: npt.NDArray[np.int64], width: int, size: int
+    ) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.bool_]]:
+        # Where each padded cell reads from, and which cells lie past their pattern's end (NaN).
         start = np.zeros(K, np.int64)
-        np.cumsum(counts[:-1], out=start[1:])
+        counts[:-1].cumsum(out=start[1:])
         col = np.arange(width)
-        at = np.minimum(start[:, None] + col[None, :], len(values) - 1)
-        return np.where(col[None, :] < counts[:, None], values[at], np.nan)
+        at = np.minimum(start[:, None] + col[None, :], size - 1)
+        return at, col[None, :] >= counts[:, None]
 
-    la, ka = padded(lam_a, na, va), padded(kappa_a, na, va)
+    at_a, pad_a = layout(na, va, len(lam_a))
+    at_b, pad_b = layout(nb, vb, len(lam_b))
+    la, ka = lam_a[at_a], kappa_a[at_a]
+    la[pad_a] = np.nan
+    ka[pad_a] = np.nan
     sh = np.asarray(shifts, np.float64)[:, None]
-    lb = padded(lam_b, nb, vb) + sh
-    kb = padded(kappa_b, nb, vb) + TWO_PI * sh
+    lb, kb = lam_b[at_b], kappa_b[at_b]
+    lb[pad_b] = np.nan
+    kb[pad_b] = np.nan
+    lb += sh
+    kb += TWO_PI * sh
     kb += np.asarray(offsets, np.float64)[:, None]
     # Compare a one period either side too (windows straddling λ = 0 or 1): with tol_arc < 1/2 only the
     # period nearest in λ can pass, so pick it per combination instead of testing all three.
     gap = lb[:, None, :] - la[:, :, None]  # (K, va, vb)
     with np.errstate(invalid="ignore"):
-        rep = np.clip(np.rint(gap), -1.0, 1.0)
+        rep = np.rint(gap)
+        np.maximum(rep, -1.0, out=rep)
+        np.minimum(rep, 1.0, out=rep)
         dl = np.abs(gap - rep) / tol_arc
         dk = np.abs(ka[:, :, None] + TWO_PI * rep - kb[:, None, :]) / tol_turn
         ok = (dl < 1.0) & (dk < 1.0)
-    kk, ii, c = np.nonzero(ok)
-    score = dl[kk, ii, c] ** 2 + dk[kk, ii, c] ** 2
-    rank = (rep[kk, ii, c].astype(np.int64) + 1) * va + ii
+    # Positions in the flat (K, va, vb) layout: 1-D gathers, and the three indices by arithmetic.
+    at = ok.reshape(-1).nonzero()[0]
+    kk, rest = np.divmod(at, max(va * vb, 1))
+    ii, c = np.divmod(rest, max(vb, 1))
+    dl_at, dk_at = dl.reshape(-1)[at], dk.reshape(-1)[at]
+    score = dl_at * dl_at + dk_at * dk_at
+    rank = (rep.reshape(-1)[at].astype(np.int64) + 1) * va + ii
     return VertexCandidates(kk, ii, c, score, rank, va, vb)
 
 
@@ -184,12 +200,19 @@ def assign_greedy(cands: VertexCandidates, extra: F64Array | None = None) -> npt
     ``extra`` (C,) adds a caller's cost (e.g. geometric) to each candidate; +inf rules one out."""
     score = cands.score if extra is None else cands.score + extra
     kk, ii, c = cands.pair, cands.ia, cands.jb
+    ikey = kk * cands.width_a + ii
+    jkey = kk * cands.width_b + c
+    live = np.isfinite(score).nonzero()[0]
+    if len(live) == 0:
+        return np.zeros(0, np.int64)
+    if np.bincount(ikey[live]).max() == 1 and np.bincount(jkey[live]).max() == 1:
+        # No vertex is wanted twice (the usual case): greedy takes every candidate, already ordered
+        # by pair then vertex of a.
+        return np.asarray(live, np.int64)
     # Best first; ties in the order of the three-period layout (period, then vertex of a, then of b).
     order = np.lexsort((c, cands.rank, score, kk))
     if extra is not None:
         order = order[np.isfinite(score[order])]
-    ikey = kk * cands.width_a + ii
-    jkey = kk * cands.width_b + c
     used_a: set[int] = set()
     used_b: set[int] = set()
     found: list[int] = []

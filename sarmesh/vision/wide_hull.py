@@ -144,7 +144,7 @@ def _runs(
     squared distance is rounded, and it is compared with a margin that can only reject.
     """
     m = len(px)
-    contour = np.repeat(np.arange(len(lengths)), lengths)
+    contour = np.arange(len(lengths)).repeat(lengths)
     pos = np.arange(m) - offsets[contour]
     if which is not None:
         contour, pos = contour[which], pos[which]
@@ -197,7 +197,7 @@ class FlatBorders:
         """Concatenate ``borders`` (each (N, 2) or OpenCV's (N, 1, 2) int32)."""
         lengths = np.fromiter((len(b) for b in borders), np.int64, len(borders))
         offsets = np.zeros(len(borders), np.int64)
-        np.cumsum(lengths[:-1], out=offsets[1:])
+        lengths[:-1].cumsum(out=offsets[1:])
         points = np.concatenate(borders).reshape(-1, 2)
         return FlatBorders(np.asarray(points, np.int32), offsets, lengths, layers)
 
@@ -249,7 +249,7 @@ def _thin_indices(borders: Sequence[I32Array], flat: FlatBorders, delta: float) 
     if flat.layers is not None:
         # Borders of different images may cross: each image gets its own plane of the index image.
         layer_base = flat.layers * plane
-        lin += np.repeat(layer_base, flat.lengths)
+        lin += layer_base.repeat(flat.lengths)
         size = plane * (int(flat.layers.max()) + 1)
     index = _index_buffer(size)
     gidx = np.arange(n, dtype=np.int32)
@@ -257,7 +257,7 @@ def _thin_indices(borders: Sequence[I32Array], flat: FlatBorders, delta: float) 
     thin = [cv2.approxPolyDP(b, delta, True) for b in borders]
     tcount = np.fromiter((len(t) for t in thin), np.int64, nb)
     tpts: I32Array = np.asarray(np.concatenate(thin).reshape(-1, 2), np.int32)
-    tbid = np.repeat(np.arange(nb, dtype=np.int64), tcount)
+    tbid = np.arange(nb, dtype=np.int64).repeat(tcount)
     tlin = tpts[:, 1].astype(np.intp) * width + tpts[:, 0]
     if layer_base is not None:
         tlin += layer_base[tbid]
@@ -267,7 +267,7 @@ def _thin_indices(borders: Sequence[I32Array], flat: FlatBorders, delta: float) 
         # Pixels written more than once: mark them, and fix the borders whose thinned points sit there.
         index[lin[clash]] = -1
         hit = index[tlin] == -1
-        for t in np.nonzero(hit)[0].tolist():
+        for t in hit.nonzero()[0].tolist():
             k = int(tbid[t])
             off, ln = int(flat.offsets[k]), int(flat.lengths[k])
             chain = pts[off : off + ln]
@@ -290,7 +290,7 @@ def _walk_chain(chain: I32Array, tpts: I32Array, sel: npt.NDArray[np.bool_], loc
     """Set ``local[sel]`` to the positions of the thinned points ``tpts[sel]`` along ``chain``, in order."""
     span = int(chain.max()) + 2
     keys = (chain[:, 1].astype(np.int64) * span + chain[:, 0]).tolist()
-    rows = np.nonzero(sel)[0]
+    rows = sel.nonzero()[0]
     found, j, ln = [], 0, len(keys)
     for key in (tpts[rows, 1].astype(np.int64) * span + tpts[rows, 0]).tolist():
         while keys[j] != key:
@@ -336,7 +336,7 @@ def polygonize_borders_flat(
     fp = polygonize_flat(FlatBorders.of(borders, layer_ids), borders, eps, delta=delta, max_run=max_run)
     out = []
     s = 0
-    for b, e in zip(borders, np.cumsum(fp.counts).tolist(), strict=True):
+    for b, e in zip(borders, fp.counts.cumsum().tolist(), strict=True):
         out.append(PolygonalBorder(b, fp.index[s:e], fp.vertices[s:e], fp.refined[s:e]))
         s = e
     return out, fp.refined, fp.counts
@@ -357,7 +357,7 @@ def polygonize_flat(
     tb, tl = _thin_indices(borders, flat, delta)
     lengths = np.bincount(tb, minlength=nb)
     offsets = np.zeros(nb, np.int64)
-    np.cumsum(lengths[:-1], out=offsets[1:])
+    lengths[:-1].cumsum(out=offsets[1:])
     thinned = flat.points[flat.offsets[tb] + tl]
     exact32 = int(np.abs(thinned).max()) < _F32_EXACT_PX
     ft = np.float32 if exact32 else np.float64
@@ -367,17 +367,18 @@ def polygonize_flat(
     short = min(max_run, 6)
     reach_arr = _runs(px, py, offsets, lengths, eps - delta, short)
     if max_run > short:
-        sat = np.nonzero(reach_arr == short)[0]
+        sat = (reach_arr == short).nonzero()[0]
         if len(sat):
             reach_arr[sat] = _runs(px, py, offsets, lengths, eps - delta, max_run, sat)
     reach = reach_arr.tolist()
     chosen: list[int] = []
     counts: list[int] = []
-    for off, n in zip(offsets.tolist(), lengths.tolist(), strict=True):
-        s = 0
-        while s < n:
-            chosen.append(off + s)
-            s += reach[off + s]
+    take = chosen.append
+    for off, end in zip(offsets.tolist(), (offsets + lengths).tolist(), strict=True):
+        s = off
+        while s < end:
+            take(s)
+            s += reach[s]
         counts.append(len(chosen))
     vidx = tl[chosen]
     owner = tb[chosen]
@@ -410,7 +411,7 @@ def refine_vertices_many(borders: Sequence[I32Array], indices: Sequence[I64Array
     idx = np.concatenate(indices).astype(np.int64)
     owner = np.repeat(np.arange(len(borders)), nv)
     refined = _refine_flat(FlatBorders.of(borders), idx, owner, nv, eps)
-    return np.split(refined, np.cumsum(nv)[:-1])
+    return np.split(refined, nv.cumsum()[:-1])
 
 
 def _refine_flat(
@@ -432,7 +433,7 @@ def _refine_flat(
     np.multiply(x, y, out=f[3, :-1])
     np.multiply(y, y, out=f[4, :-1])
     voff = np.zeros(len(nv), np.int64)
-    np.cumsum(nv[:-1], out=voff[1:])
+    nv[:-1].cumsum(out=voff[1:])
     vo = voff[owner]
     nvo = nv[owner]
     local = np.arange(len(idx)) - vo

@@ -125,3 +125,53 @@ def test_a_geometrically_ruled_out_candidate_does_not_take_the_vertex() -> None:
     extra[(c.ia == 0) & (c.jb == 1)] = 1.5
     pick = assign_greedy(c, extra)
     assert [(int(c.ia[p]), int(c.jb[p])) for p in pick] == [(0, 0), (1, 2)]
+
+
+def _reference_greedy(c: VertexCandidates, extra: np.ndarray) -> list[int]:
+    """The one-to-one greedy spelt out: lowest cost first (ties: period and vertex of a, then of b)."""
+    cost = c.score + extra
+    order = sorted(
+        (p for p in range(len(c)) if np.isfinite(cost[p])),
+        key=lambda p: (int(c.pair[p]), float(cost[p]), int(c.rank[p]), int(c.jb[p])),
+    )
+    used_a: set[tuple[int, int]] = set()
+    used_b: set[tuple[int, int]] = set()
+    found = []
+    for p in order:
+        ka, kb = (int(c.pair[p]), int(c.ia[p])), (int(c.pair[p]), int(c.jb[p]))
+        if ka not in used_a and kb not in used_b:
+            used_a.add(ka)
+            used_b.add(kb)
+            found.append(p)
+    return sorted(found, key=lambda p: (int(c.pair[p]), int(c.ia[p])))
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("conflicts", [False, True])
+def test_greedy_assignment_matches_the_reference_with_and_without_conflicts(seed: int, conflicts: bool) -> None:
+    # Without conflicts every vertex is wanted at most once (assign_greedy's fast path); with them,
+    # wide windows let several candidates want one vertex (the greedy loop).
+    rng = np.random.default_rng(seed)
+    k = 4
+    count_a = rng.integers(3, 8, k)
+    lam_a = np.concatenate([(np.arange(n) + rng.uniform(0, 0.5, n)) / n for n in count_a])
+    kappa_a = rng.uniform(0, 0.3, len(lam_a))
+    if conflicts:
+        count_b = rng.integers(3, 8, k)
+        lam_b = np.concatenate([np.sort(rng.uniform(0, 1, n)) for n in count_b])
+        kappa_b = rng.uniform(0, 0.3, len(lam_b))
+        tol_arc = 0.2
+    else:
+        count_b = count_a
+        lam_b = lam_a + rng.uniform(-0.005, 0.005, len(lam_a))
+        kappa_b = kappa_a + rng.uniform(-0.01, 0.01, len(lam_a))
+        tol_arc = 0.02
+    c = vertex_candidates_flat(
+        lam_a, kappa_a, count_a, lam_b, kappa_b, count_b, np.zeros(k), np.zeros(k), tol_arc=tol_arc, tol_turn=0.3
+    )
+    wanted_twice = np.bincount(c.pair * c.width_a + c.ia).max() > 1 or np.bincount(c.pair * c.width_b + c.jb).max() > 1
+    assert wanted_twice == conflicts
+    ruled_out = np.where(rng.uniform(size=len(c)) < 0.3, np.inf, rng.uniform(0, 1, len(c)))
+    for extra in (np.zeros(len(c)), ruled_out):
+        assert assign_greedy(c, extra).tolist() == _reference_greedy(c, extra)
+    assert assign_greedy(c).tolist() == _reference_greedy(c, np.zeros(len(c)))
