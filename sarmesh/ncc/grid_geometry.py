@@ -8,6 +8,8 @@ south-west corner of cell (0, 0), as nav_msgs/OccupancyGrid's ``info.origin``.
 from __future__ import annotations
 
 import math
+from collections import deque
+from collections.abc import Container, Sequence
 from dataclasses import dataclass
 
 from sarmesh.errors import ConfigError
@@ -61,3 +63,27 @@ class GridGeometry:
     def corner_of(self, row: int, col: int) -> tuple[float, float]:
         """Mission-frame ``(x_m, y_m)`` of grid vertex ``(row, col)`` (the south-west corner of that cell)."""
         return (self.origin_x_m + col * self.cell_size_m, self.origin_y_m + row * self.cell_size_m)
+
+
+def bfs_path(src: int, nbrs: Sequence[Sequence[int]], targets: Container[int]) -> list[int] | None:
+    """Flat cells after ``src`` up to and including the nearest cell of ``targets`` on a breadth-first
+    (fewest-steps) path over the adjacency lists ``nbrs``; ``[]`` when ``src`` is a target, None when no
+    target is reachable."""
+    if src in targets:
+        return []
+    prev = {src: -1}
+    q: deque[int] = deque([src])
+    while q:
+        x = q.popleft()
+        for y in nbrs[x]:
+            if y in prev:
+                continue
+            prev[y] = x
+            if y in targets:
+                out = [y]
+                while prev[out[-1]] != src:
+                    out.append(prev[out[-1]])
+                out.reverse()
+                return out
+            q.append(y)
+    return None

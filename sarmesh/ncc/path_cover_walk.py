@@ -16,15 +16,13 @@ Revisits come only from the transits (a region that ends as one piece is walked 
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 import numpy.typing as npt
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import maximum_flow
 
 from sarmesh.errors import PlanningError
-from sarmesh.ncc.grid_geometry import Cell
+from sarmesh.ncc.grid_geometry import Cell, bfs_path
 
 
 def grid_neighbours(mask: npt.NDArray[np.bool_]) -> list[tuple[int, ...]]:
@@ -226,28 +224,6 @@ def _pieces_of(links: list[list[int]], cells: list[int]) -> list[tuple[bool, lis
     return out
 
 
-def _transit(src: int, nbrs_t: list[tuple[int, ...]], targets: dict[int, int]) -> list[int] | None:
-    """BFS-shortest path from ``src`` (excluded) to the nearest cell in ``targets``; [] if src is one."""
-    if src in targets:
-        return []
-    prev = {src: -1}
-    q: deque[int] = deque([src])
-    while q:
-        x = q.popleft()
-        for y in nbrs_t[x]:
-            if y in prev:
-                continue
-            prev[y] = x
-            if y in targets:
-                out = [y]
-                while prev[out[-1]] != src:
-                    out.append(prev[out[-1]])
-                out.reverse()
-                return out
-            q.append(y)
-    return None
-
-
 def _ends(is_cycle: bool, seq: list[int]) -> list[tuple[int, int, int, bool]]:
     """Ways to walk a piece whole as (first, last, rotation, forward): a path from either end; a cycle from
     any cell in either direction. :func:`_order` builds the cell list of one of them."""
@@ -334,7 +310,7 @@ def path_cover_walk(
                         best = (est, pid, i, (rot, fwd))
                 if best is not None and best[0] == 0:
                     break
-        leg = _transit(walk[-1], nbrs_t, entry)
+        leg = bfs_path(walk[-1], nbrs_t, entry)
         if leg is None and best is None:
             left = sum(len(p[1]) for p in remaining.values())
             raise PlanningError(f"{left} region cells cannot be reached from {start}")
@@ -342,7 +318,7 @@ def path_cover_walk(
             _, pid, i, (rot, fwd) = best
             order = _order(*remaining[pid], rot, fwd)
             # A transit may already have crossed the piece's far end; then it rejoins there.
-            back_leg = _transit(order[-1], nbrs_t, {walk[i + 1]: 0}) or []
+            back_leg = bfs_path(order[-1], nbrs_t, {walk[i + 1]: 0}) or []
             walk[i + 1 : i + 1] = order[:-1] if order[-1] == walk[i + 1] else order + back_leg[:-1]
             is_cycle, seq = remaining.pop(pid)
             for v in seq if is_cycle else (seq[0], seq[-1]):

@@ -28,7 +28,7 @@ import numpy.typing as npt
 from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from sarmesh.ncc.grid_geometry import Cell
+from sarmesh.ncc.grid_geometry import Cell, bfs_path
 
 _NEAR = 4  # steps; candidate links are looked for within this distance
 _MAX_PASSES = 30
@@ -455,28 +455,6 @@ def _improve(tour: list[int], d: _Metric, pin_end: bool = False, deep: bool = Tr
     return tour
 
 
-def _path(src: int, dst: int, nbrs: list[tuple[int, ...]]) -> list[int]:
-    """Cells after ``src`` up to and including ``dst`` on a BFS-shortest path."""
-    if src == dst:
-        return []
-    prev = {src: -1}
-    q: deque[int] = deque([src])
-    while q:
-        x = q.popleft()
-        for y in nbrs[x]:
-            if y in prev:
-                continue
-            prev[y] = x
-            if y == dst:
-                out = [y]
-                while prev[out[-1]] != src:
-                    out.append(prev[out[-1]])
-                out.reverse()
-                return out
-            q.append(y)
-    raise ValueError(f"no path from {src} to {dst}")  # pragma: no cover - callers pass connected cells
-
-
 def shorten_walk(
     walk: list[Cell],
     region: npt.NDArray[np.bool_],
@@ -512,7 +490,7 @@ def shorten_walk(
     tour = _improve(list(range(len(order))), d, pin_end, deep, kicks)
     out = [order[tour[0]]]
     for a, b in itertools.pairwise(tour):
-        out.extend(_path(order[a], order[b], traversable_nbrs))
+        out.extend(path_between(order[a], order[b], traversable_nbrs))
     if len(out) >= len(walk):
         return walk
     return [divmod(v, w) for v in out]
@@ -524,4 +502,7 @@ StepMetric = _Metric
 
 def path_between(src: int, dst: int, nbrs: list[tuple[int, ...]]) -> list[int]:
     """Flat cells after ``src`` up to and including ``dst`` on a BFS-shortest path over ``nbrs``."""
-    return _path(src, dst, nbrs)
+    path = bfs_path(src, nbrs, (dst,))
+    if path is None:  # pragma: no cover - callers pass connected cells
+        raise ValueError(f"no path from {src} to {dst}")
+    return path
