@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 import numpy.typing as npt
-from scipy.sparse import coo_matrix
+from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from sarmesh.ncc.grid_geometry import Cell
@@ -52,19 +52,28 @@ def distances_from(mask: npt.NDArray[np.bool_], sources: Sequence[Cell]) -> npt.
     return out
 
 
-def step_distances(mask: npt.NDArray[np.bool_], sources: Sequence[Cell]) -> npt.NDArray[np.float64]:
-    """``len(sources)`` × H × W counts of 4-adjacent steps from each source through ``mask``; ``inf`` if none."""
+def step_graph(mask: npt.NDArray[np.bool_]) -> csr_matrix:
+    """The 4-adjacency of ``mask`` cells as a sparse graph over flat cell indices (row * W + col), unit
+    weights, both directions stored so searches can run as directed (no per-call symmetrisation)."""
     h, w = mask.shape
     idx = np.arange(h * w).reshape(h, w)
     right = mask[:, :-1] & mask[:, 1:]
     down = mask[:-1, :] & mask[1:, :]
     r = np.concatenate([idx[:, :-1][right], idx[:-1, :][down]])
     c = np.concatenate([idx[:, 1:][right], idx[1:, :][down]])
-    graph = coo_matrix((np.ones(len(r)), (r, c)), shape=(h * w, h * w)).tocsr()
+    rows, cols = np.concatenate([r, c]), np.concatenate([c, r])
+    return coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(h * w, h * w)).tocsr()
+
+
+def step_distances(mask: npt.NDArray[np.bool_], sources: Sequence[Cell]) -> npt.NDArray[np.float64]:
+    """``len(sources)`` × H × W counts of 4-adjacent steps from each source through ``mask``; ``inf`` if none."""
+    h, w = mask.shape
+    graph = step_graph(mask)
     out = np.full((len(sources), h, w), np.inf)
     valid = [k for k, s in enumerate(sources) if 0 <= s[0] < h and 0 <= s[1] < w and mask[s]]
     if valid:
-        d = dijkstra(graph, directed=False, unweighted=True, indices=[int(idx[sources[k]]) for k in valid])
+        flat = [sources[k][0] * w + sources[k][1] for k in valid]
+        d = dijkstra(graph, directed=True, unweighted=True, indices=flat)
         d = np.atleast_2d(d).reshape(len(valid), h, w)
         d[:, ~mask] = np.inf
         out[valid] = d

@@ -17,10 +17,10 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import numpy.typing as npt
 from scipy import ndimage
-from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from sarmesh.ncc.coverage_shares import round_targets
+from sarmesh.ncc.geodesic_distance import step_graph
 from sarmesh.ncc.grid_geometry import Cell
 from sarmesh.ncc.region_split import tune_voronoi
 from sarmesh.ncc.remaining_split import RemainingSplit
@@ -36,13 +36,7 @@ def _steps_from_sets(
 ) -> npt.NDArray[np.float64]:
     """k × H × W 4-connected steps from the nearest cell of each source set (inf where unreachable)."""
     h, w = traversable.shape
-    idx = np.arange(h * w).reshape(h, w)
-    right = traversable[:, :-1] & traversable[:, 1:]
-    down = traversable[:-1, :] & traversable[1:, :]
-    r = np.concatenate([idx[:, :-1][right], idx[:-1, :][down]])
-    c = np.concatenate([idx[:, 1:][right], idx[1:, :][down]])
-    rows, cols = np.concatenate([r, c]), np.concatenate([c, r])
-    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(h * w, h * w)).tocsr()
+    graph = step_graph(traversable)
     out = np.full((len(sources), h, w), np.inf)
     for i, src in enumerate(sources):
         cells = np.flatnonzero(src & traversable)

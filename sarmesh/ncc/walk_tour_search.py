@@ -25,9 +25,10 @@ from collections import deque
 
 import numpy as np
 import numpy.typing as npt
-from scipy.sparse import coo_matrix, csr_matrix
+from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from sarmesh.ncc.geodesic_distance import step_graph
 from sarmesh.ncc.grid_geometry import Cell, bfs_path
 
 _NEAR = 4  # steps; candidate links are looked for within this distance
@@ -39,18 +40,6 @@ _KICKS_PER_LINK = 2  # iterated-local-search kicks per long link of the descende
 _MAX_KICKS = 60
 _KICK_RADIUS = 8  # cells (Manhattan) around a kick's first cut within which its other two cuts are drawn
 _MAX_RUN = 40  # longest run of cells Or-opt moves as one piece
-
-
-def _graph(mask: npt.NDArray[np.bool_]) -> csr_matrix:
-    h, w = mask.shape
-    idx = np.arange(h * w).reshape(h, w)
-    right = mask[:, :-1] & mask[:, 1:]
-    down = mask[:-1, :] & mask[1:, :]
-    r = np.concatenate([idx[:, :-1][right], idx[:-1, :][down]])
-    c = np.concatenate([idx[:, 1:][right], idx[1:, :][down]])
-    # Both directions stored, so searches can run as directed (no per-call symmetrisation).
-    rows, cols = np.concatenate([r, c]), np.concatenate([c, r])
-    return coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(h * w, h * w)).tocsr()
 
 
 class _Metric:
@@ -197,13 +186,13 @@ class _Metric:
 
     def _search(self, a: int) -> npt.NDArray[np.float64]:
         if self._box_graph is None:
-            self._box_graph = _graph(self._box)
+            self._box_graph = step_graph(self._box)
         d = dijkstra(self._box_graph, directed=True, unweighted=True, indices=int(self._box_index[a]))
         row: npt.NDArray[np.float64] = np.asarray(d, dtype=np.float64)[self._box_index]
         if not np.isfinite(row).all():
             # Some shortest path leaves the box: search the whole map.
             if self._full_graph is None:
-                self._full_graph = _graph(self._traversable)
+                self._full_graph = step_graph(self._traversable)
             d = dijkstra(self._full_graph, directed=True, unweighted=True, indices=self._flat[a])
             row = np.minimum(row, np.asarray(d, dtype=np.float64)[np.asarray(self._flat)])
         return row
