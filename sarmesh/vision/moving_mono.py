@@ -53,8 +53,11 @@ class MovingMonoStereo:
     ) -> tuple[StereoResult, PinholeCamera]:
         """The pipeline result (first camera's frame) and the first camera, for :func:`mission_points`."""
         cam_a, cam_b = self.camera_at(pose_first), self.camera_at(pose_second)
-        pipe = StereoPipeline(relative_rig(cam_a, cam_b), self.binarizer, self.config)
-        return pipe.process(first, second), cam_a
+        return self.process_rig(first, second, relative_rig(cam_a, cam_b)), cam_a
+
+    def process_rig(self, first: AnyArray, second: AnyArray, rig: StereoCalibration) -> StereoResult:
+        """The pipeline on two frames whose rig (:func:`relative_rig` of their cameras) is already known."""
+        return StereoPipeline(rig, self.binarizer, self.config).process(first, second)
 
 
 def mission_points(camera: PinholeCamera, points_m: F64Array) -> F64Array:

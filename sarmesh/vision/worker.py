@@ -244,10 +244,9 @@ class VisionWorker:
         self._kept = here  # chain: this frame is the first of the next pair
         self.counts["pairs"] += 1
         found: list[CameraDetection] = []
-        if "shape" in self.config.detectors:
-            res, _cam = self.mono.process(kept.image, kept.pose, here.image, here.pose)
-            found += _shape_detections(res, "camera.mono")
         rig = relative_rig(kept.camera, here.camera)
+        if "shape" in self.config.detectors:
+            found += _shape_detections(self.mono.process_rig(kept.image, here.image, rig), "camera.mono")
         if "thermal" in self._detectors and kept.thermal is not None and here.thermal is not None:
             t = self._detectors["thermal"]
             found += locate_stereo(
