@@ -18,11 +18,53 @@ from typing import IO, Self
 from sarmesh.errors import SarmeshError
 
 
+def _ephemeral_range() -> tuple[int, int]:
+    try:
+        lo, hi = Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()
+        return int(lo), int(hi)
+    except (OSError, ValueError):
+        return 32768, 60999  # Linux's default
+
+
+def _port_pool() -> range:
+    # Ports the kernel hands out for outgoing connections (and for bind to port 0) can be taken by any
+    # process's connect() between our check and the child's listen: a CI run lost a test that way. So
+    # ports come from outside the ephemeral range, where only an explicit bind can take them.
+    lo, hi = _ephemeral_range()
+    if lo - 1024 >= 4096:
+        return range(max(1024, lo - 12000), lo)
+    return range(hi + 1, 65536)
+
+
+_POOL = _port_pool()
+_issued: set[int] = set()
+_cursor = os.getpid() * 7919  # parallel runs start far apart in the pool
+_port_lock = threading.Lock()
+
+
+def _bindable(port: int) -> bool:
+    for kind in (socket.SOCK_STREAM, socket.SOCK_DGRAM):
+        with socket.socket(socket.AF_INET, kind) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                return False
+    return True
+
+
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    """A port on 127.0.0.1 free right now (the kernel picks it, so parallel runs do not collide)."""
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    """A port on 127.0.0.1, free for TCP and UDP right now, never handed out before by this process, and
+    outside the kernel's ephemeral range (``kind`` is kept for callers that say which they need)."""
+    global _cursor
+    del kind
+    with _port_lock:
+        for _ in range(len(_POOL)):
+            port = _POOL[_cursor % len(_POOL)]
+            _cursor += 1
+            if port not in _issued and _bindable(port):
+                _issued.add(port)
+                return port
+    raise SarmeshError(f"no free loopback port in {_POOL.start}-{_POOL.stop - 1}")
 
 
 def endpoint(port: int) -> str:
