@@ -11,16 +11,19 @@ from __future__ import annotations
 
 import statistics
 import time
+from collections.abc import Callable
 
 import numpy as np
 from scipy import ndimage
 
-from sarmesh.ncc.coverage_planner import PlannerRobot, plan_coverage
+from sarmesh.ncc.coverage_planner import CoveragePlan, PlannerRobot, plan_coverage
 from sarmesh.ncc.mission import MissionDefinition, mission_from_grid
 from sarmesh.ncc.path_cover_walk import _two_matching
+from sarmesh.ncc.service import NccOptions
 
 SEEDS = range(5)
 DROPOUT_SEEDS = range(10)  # the first len(SEEDS) give the headline figures, all of them the wider check
+REPLAN_BUDGET_S = NccOptions().replan_budget_s  # what the NCC gives a re-plan
 
 
 def blocks(n: int, density: float, seed: int) -> np.ndarray:
@@ -125,30 +128,42 @@ def timing() -> None:
     )
 
 
+def half_way(
+    maker: Callable[[int, float, int], np.ndarray], seed: int
+) -> tuple[MissionDefinition, CoveragePlan, np.ndarray, list[PlannerRobot]]:
+    """A 50×50 mission planned for 3 spread robots, what they covered half way, and the survivors of r1."""
+    mission = mission_from_grid("b", maker(50, 0.17, seed), 1.0)
+    robots = fleet(50, "spread")
+    plan = plan_coverage(mission, robots)
+    half = plan.makespan_s / 2.0
+    covered = np.zeros(mission.grid.shape, dtype=bool)
+    pos = {}
+    for rp in plan.robots:
+        steps = min(len(rp.path), max(1, int(half * rp.rate_cells_per_s)))
+        for c in rp.path[:steps]:
+            covered[c] = True
+        pos[rp.robot_id] = rp.path[steps - 1]
+    survivors = [
+        PlannerRobot(r.robot_id, r.platform, pos[r.robot_id], r.speed_mps, r.sweep_width_m)
+        for r in robots
+        if r.robot_id != "r1"
+    ]
+    return mission, plan, covered, survivors
+
+
 def dropout() -> None:
-    print("drop-out half-way (r1 lost): survivors' makespan for the rest vs new lower bound")
+    print(
+        f"drop-out half-way (r1 lost): survivors' makespan for the rest vs new lower bound; re-plans with the "
+        f"NCC's default budget of {REPLAN_BUDGET_S} s"
+    )
     rows = []
     for seed in DROPOUT_SEEDS:
-        mission = mission_from_grid("b", blocks(50, 0.17, seed), 1.0)
-        robots = fleet(50, "spread")
-        plan = plan_coverage(mission, robots)
-        half = plan.makespan_s / 2.0
-        covered = np.zeros(mission.grid.shape, dtype=bool)
-        pos = {}
-        for rp in plan.robots:
-            steps = min(len(rp.path), max(1, int(half * rp.rate_cells_per_s)))
-            for c in rp.path[:steps]:
-                covered[c] = True
-            pos[rp.robot_id] = rp.path[steps - 1]
-        survivors = [
-            PlannerRobot(r.robot_id, r.platform, pos[r.robot_id], r.speed_mps, r.sweep_width_m)
-            for r in robots
-            if r.robot_id != "r1"
-        ]
+        mission, plan, covered, survivors = half_way(blocks, seed)
         t0 = time.perf_counter()
-        re = plan_coverage(mission, survivors, covered=covered, previous=plan)
+        re = plan_coverage(mission, survivors, covered=covered, previous=plan, budget_s=REPLAN_BUDGET_S)
         dt = time.perf_counter() - t0
         # Baseline 1: the whole orphan remainder goes to the survivor nearest to it, others keep their rest.
+        half = plan.makespan_s / 2.0
         lost_rest = [c for c in plan.robot("r1").cells if not covered[c]]
         keep = {rp.robot_id: sum(1 for c in rp.path[int(half * rp.rate_cells_per_s) :]) for rp in plan.robots}
         orphan = max(keep["r0"], keep["r2"]) + len(lost_rest)
@@ -184,6 +199,28 @@ def dropout() -> None:
     )
 
 
+def budget_effect() -> None:
+    """The same drop-out with and without the re-plan budget, on both map kinds (unbudgeted = baseline)."""
+    print(f"re-plan budget {REPLAN_BUDGET_S} s vs none (drop-out half way, 5 seeds; baseline = no budget)")
+    for name, maker in (("blocks", blocks), ("cells", cells)):
+        out: dict[bool, list[tuple[float, float]]] = {True: [], False: []}
+        for seed in SEEDS:
+            mission, plan, covered, survivors = half_way(maker, seed)
+            for budgeted in (False, True):
+                t0 = time.perf_counter()
+                re = plan_coverage(
+                    mission, survivors, covered=covered, previous=plan, budget_s=REPLAN_BUDGET_S if budgeted else None
+                )
+                out[budgeted].append((time.perf_counter() - t0, re.makespan_s / re.lower_bound_s))
+        (tb, rb), (tn, rn) = (list(zip(*out[b], strict=True)) for b in (True, False))
+        print(
+            f"  {name:<6} makespan/bound mean {statistics.mean(rb):.4f} vs {statistics.mean(rn):.4f} "
+            f"(worst {max(rb):.4f} vs {max(rn):.4f}); re-plan median {statistics.median(tb) * 1000:.0f} vs "
+            f"{statistics.median(tn) * 1000:.0f} ms, worst {max(tb) * 1000:.0f} vs {max(tn) * 1000:.0f} ms "
+            f"(time ratio {statistics.median(tb) / statistics.median(tn):.2f})"
+        )
+
+
 def maze_shares() -> None:
     """3 robots on 31×31 perfect mazes: worst share error vs the best any connected split can do."""
     from tests.ncc.maps import maze
@@ -215,6 +252,7 @@ def main() -> None:
     equal_share_baseline()
     timing()
     dropout()
+    budget_effect()
     maze_shares()
 
 

@@ -63,6 +63,7 @@ _SHIFT_BLOCKS = 0.018
 _SHIFT_CELLS = 0.01
 _SEED_SPACING = 3.0  # cells; closer seeds make the Voronoi offsets too coarse to balance
 _EXCHANGE_S = 0.1  # most seconds a re-plan's walks spend exchanging cells (a cap for slow machines)
+_BUDGET_SEARCH = 0.8  # fraction of a planning budget the searches may use
 
 
 @dataclass(frozen=True)
@@ -299,10 +300,12 @@ def _best_walk(
     deep: bool = True,
     search: bool = True,
     kicks: bool = False,
+    deadline: float | None = None,
 ) -> list[Cell]:
     """The shorter of the path-cover walk (exact on STC-friendly maps) and the Warnsdorff walk (better on noise),
     then shortened by 2-opt / Or-opt on its visiting order (:mod:`walk_tour_search`; ``deep`` adds its depth-2
-    moves, ``kicks`` an iterated local search) if it has revisits; without ``search``, the shorter walk as it is."""
+    moves, ``kicks`` an iterated local search, none of it past ``deadline``) if it has revisits; without
+    ``search``, the shorter walk as it is."""
     n = int(region.sum())
     a = path_cover_walk(region, traversable, start, nbrs)
     if len(a) <= n + 1:
@@ -315,9 +318,10 @@ def _best_walk(
     if len(a) <= _NEAR_EXACT * n + 2:
         # Few revisits (broken blocks): Warnsdorff's walk is rarely better here and costs as much again, and
         # the depth-2 moves rarely pay for their time.
-        return shorten_walk(a, region, traversable, nbrs, deep=False)
+        return shorten_walk(a, region, traversable, nbrs, deep=False, deadline=deadline)
     b = cover_walk(region, traversable, start, nbrs)
-    return shorten_walk(a if len(a) <= len(b) else b, region, traversable, nbrs, deep=deep, kicks=kicks)
+    best = a if len(a) <= len(b) else b
+    return shorten_walk(best, region, traversable, nbrs, deep=deep, kicks=kicks, deadline=deadline)
 
 
 def _block_aligned(cover: npt.NDArray[np.bool_], masks: Sequence[npt.NDArray[np.bool_]]) -> float:
@@ -429,9 +433,11 @@ def _keep_previous(
     trav: dict[Platform, npt.NDArray[np.bool_]],
     nbrs: dict[Platform, list[tuple[int, ...]]],
     trimming: bool,
+    deadline: float | None,
 ) -> RemainingSplit | None:
     """The better keep-your-own-cells candidate (orphans cut by remaining time along one walk, or handed out by
-    proximity to each survivor's leftovers), or None where it does not apply (joins, mixed platforms, caps)."""
+    proximity to each survivor's leftovers), or None where it does not apply (joins, mixed platforms, caps).
+    Walks are not searched past ``deadline``, and the proximity candidate is not tried after it."""
     if previous is None or trimming or len(trav) != 1 or previous.owner.shape != cover.shape:
         return None
     index = {rp.robot_id: i for i, rp in enumerate(previous.robots)}
@@ -446,11 +452,11 @@ def _keep_previous(
         # The cutting rounds often come back to the same region; its walk is kept.
         key = (np.packbits(region).tobytes(), start)
         if key not in done:
-            done[key] = _best_walk(region, mask, start, nbrs[platform], deep=False)
+            done[key] = _best_walk(region, mask, start, nbrs[platform], deep=False, deadline=deadline)
         return list(done[key])
 
     def polish(path: list[Cell], region: npt.NDArray[np.bool_]) -> list[Cell]:
-        return shorten_walk(path, region, mask, nbrs[platform])
+        return shorten_walk(path, region, mask, nbrs[platform], deadline=deadline)
 
     # Quick walks while cutting (many candidates); each survivor's final walk gets the full search once.
     current = {r.robot_id for r in robots}
@@ -458,7 +464,8 @@ def _keep_previous(
     # The lost robots' planned walks, one after another: what is left of them is a ready orphan walk.
     orders = [[c for path in lost for c in path]] if lost else []
     by_time = split_remaining(cover, own, starts, rates, mask, quick, polish, orphan_orders=orders)
-    by_place = split_orphans_by_proximity(cover, own, starts, rates, mask, quick, polish)
+    late = deadline is not None and time.perf_counter() > deadline
+    by_place = None if late else split_orphans_by_proximity(cover, own, starts, rates, mask, quick, polish)
     options = [s for s in (by_time, by_place) if s is not None]
     if not options:
         return None
@@ -471,6 +478,7 @@ def plan_coverage(
     covered: npt.NDArray[np.bool_] | None = None,
     balance_paths: bool = True,
     previous: CoveragePlan | None = None,
+    budget_s: float | None = None,
 ) -> CoveragePlan:
     """Split the not-yet-covered searchable cells among ``robots`` from their current cells.
 
@@ -480,11 +488,17 @@ def plan_coverage(
     and runs of cells where that lowers the makespan (:mod:`walk_exchange`). Regions of such a re-plan may
     be disconnected and its shares may move off ``target_cells``: every cell is still searched exactly once.
 
+    ``budget_s`` bounds the time spent searching for shorter walks and better cuts (for re-plans that must
+    be quick whatever the map): past it every search stops with the best it has, so a plan always comes
+    back, a little later than the budget (what is left is construction, not search), possibly longer.
+
     Raises PlanningError when there is nothing to plan for: no robot, duplicate ids, or no robot able to
     reach any cell to search. Cells no robot can reach are returned in ``unreachable``; cells beyond the
     fleet's endurance in ``left_over``.
     """
     t0 = time.perf_counter()
+    # Searches stop short of the budget: building the plan from what they found takes the rest.
+    deadline = None if budget_s is None else t0 + _BUDGET_SEARCH * budget_s
     if not robots:
         raise PlanningError("no robot available to cover the area")
     ids = [r.robot_id for r in robots]
@@ -702,7 +716,7 @@ def plan_coverage(
                 new = max(len(p) / rt for p, rt in zip(paths2, rates, strict=True))
                 if new < old:
                     owner, paths = owner2, paths2
-    kept = _keep_previous(previous, robots, cover, elig, starts, rates, trav, nbrs, trimming)
+    kept = _keep_previous(previous, robots, cover, elig, starts, rates, trav, nbrs, trimming, deadline)
     if kept is not None:
         old_t = max(len(p) / rt for p, rt in zip(paths, rates, strict=True))
         new_t = max(len(p) / rt for p, rt in zip(kept.paths, rates, strict=True))
@@ -719,8 +733,8 @@ def plan_coverage(
             rates,
             mask,
             mask_nbrs,
-            lambda path, region: shorten_walk(path, region, mask, mask_nbrs, deep=False),
-            deadline=time.perf_counter() + _EXCHANGE_S,
+            lambda path, region: shorten_walk(path, region, mask, mask_nbrs, deep=False, deadline=deadline),
+            deadline=min(time.perf_counter() + _EXCHANGE_S, math.inf if deadline is None else deadline),
         )
         owner, paths = exchanged.owner, [list(p) for p in exchanged.paths]
     # Only the slowest walk sets the makespan: search it harder (large maps: at all), then whichever is
@@ -729,14 +743,20 @@ def plan_coverage(
     searched: set[int] = set()
     while True:
         slowest = max(range(k), key=lambda i: len(paths[i]) / rates[i])
-        if slowest in searched:
+        if slowest in searched or (deadline is not None and time.perf_counter() > deadline):
             break
         searched.add(slowest)
         r = robots[slowest]
         region = (owner == slowest) & cover
         if region.any():
             polished = _best_walk(
-                region, trav[r.platform], starts[slowest], nbrs[r.platform], deep=not quick, kicks=not quick
+                region,
+                trav[r.platform],
+                starts[slowest],
+                nbrs[r.platform],
+                deep=not quick,
+                kicks=not quick,
+                deadline=deadline,
             )
             paths[slowest] = min(paths[slowest], polished, key=len)
     owner_out = np.where(cover & (owner >= 0), owner, -1).astype(np.int32)

@@ -51,8 +51,11 @@ def _now_ms() -> int:
 class MissionState:
     """Mission model + planner + store. Single-threaded: call it from one NCC thread."""
 
-    def __init__(self, mission: MissionDefinition, store: MissionStore, gate_m: float = 3.0) -> None:
+    def __init__(
+        self, mission: MissionDefinition, store: MissionStore, gate_m: float = 3.0, replan_budget_s: float | None = None
+    ) -> None:
         self.mission = mission
+        self.replan_budget_s = replan_budget_s
         self.store = store
         self.registry: VictimRegistry = store.rebuild_registry(gate_m)
         self.covered = np.zeros(mission.grid.shape, dtype=bool)
@@ -229,7 +232,13 @@ class MissionState:
             raise PlanningError("no robot in the fleet")
         # The plan being replaced lets survivors keep their own uncovered cells and share out only the orphans
         # (the drop-out re-plan the planner benchmark measures); a newcomer makes it a full re-split.
-        plan = plan_coverage(self.mission, list(self.fleet.values()), covered=self.covered, previous=self.plan)
+        plan = plan_coverage(
+            self.mission,
+            list(self.fleet.values()),
+            covered=self.covered,
+            previous=self.plan,
+            budget_s=self.replan_budget_s if self.plan is not None else None,
+        )
         self.plan_seq += 1
         plan_id = f"plan-{self.plan_seq}-{uuid.uuid4().hex[:8]}"
         now = _now_ms()

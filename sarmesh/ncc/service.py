@@ -160,6 +160,10 @@ class NccOptions(cfgmod.Section):
     #: A robot that rejected or failed its survey gets a share again after this long (reasons such as
     #: "no GPS fix yet", "e-stop engaged" or "busy" pass); it doubles on every repeat, up to 10 minutes.
     bench_s: Annotated[float, Field(gt=0.0, le=3600.0)] = 15.0
+    #: A re-plan (fleet change, operator request) stops searching for shorter walks after this and uses the
+    #: best plan found; the first plan of a mission has no budget. On maps of scattered single-cell obstacles
+    #: a larger budget buys walks a few per cent shorter (README, Benchmarks).
+    replan_budget_s: Annotated[float, Field(gt=0.0, le=600.0)] = 0.3
 
 
 class PanelSection(cfgmod.Section):
@@ -371,7 +375,7 @@ class NccService:
         self._count_lock = threading.Lock()
         self._mid = session.mission
         self._grid_spec = grid_layers.grid_spec(mission.grid)
-        self.state = MissionState(mission, store, gate_m)
+        self.state = MissionState(mission, store, gate_m, self.options.replan_budget_s)
         self._queue: queue.Queue[tuple[str, Any]] = queue.Queue()
         self._cond = threading.Condition()
         self._generation = 0

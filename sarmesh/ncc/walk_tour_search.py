@@ -21,6 +21,7 @@ from __future__ import annotations
 import heapq
 import itertools
 import math
+import time
 from collections import deque
 
 import numpy as np
@@ -198,8 +199,16 @@ class _Metric:
         return row
 
 
-def _improve(tour: list[int], d: _Metric, pin_end: bool = False, deep: bool = True, kicks: bool = False) -> list[int]:
-    """2-opt / Or-opt descent on an open path whose first node (and last, with ``pin_end``) is pinned."""
+def _improve(
+    tour: list[int],
+    d: _Metric,
+    pin_end: bool = False,
+    deep: bool = True,
+    kicks: bool = False,
+    deadline: float | None = None,
+) -> list[int]:
+    """2-opt / Or-opt descent on an open path whose first node (and last, with ``pin_end``) is pinned; no move
+    is tried after ``deadline`` (a :func:`time.perf_counter` value), the tour so far is returned."""
     n = len(tour)
     last_free = n if not pin_end else n - 1  # positions < last_free may move
     pos = [0] * n
@@ -380,11 +389,15 @@ def _improve(tour: list[int], d: _Metric, pin_end: bool = False, deep: bool = Tr
         gap = np.abs(np.diff(d.rows_np[t_arr])) + np.abs(np.diff(d.cols_np[t_arr]))
         return np.flatnonzero(gap > 1).tolist()
 
+    def late() -> bool:
+        return deadline is not None and time.perf_counter() > deadline
+
     def descend(nodes: list[int]) -> None:
         """Apply improving moves around ``nodes`` and around every link those moves change."""
         queue = deque(nodes)
         queued = set(nodes)
-        while queue:
+        # Every applied move leaves a valid, shorter tour, so stopping between nodes is safe.
+        while queue and not late():
             node = queue.popleft()
             queued.discard(node)
             # Positions shift as moves are applied; follow the node, not the index.
@@ -402,6 +415,8 @@ def _improve(tour: list[int], d: _Metric, pin_end: bool = False, deep: bool = Tr
         return sum(d(a, b) for a, b in itertools.pairwise(tour))
 
     for _ in range(_MAX_PASSES):
+        if late():
+            return tour
         before = list(tour)
         descend(sorted({tour[j] for i in long_links() for j in (i, i + 1)}))
         if tour == before:
@@ -414,6 +429,8 @@ def _improve(tour: list[int], d: _Metric, pin_end: bool = False, deep: bool = Tr
     best = cost()
     longs = long_links()
     for _ in range(min(_KICKS_PER_LINK * len(longs), _MAX_KICKS)):
+        if late():
+            break
         longs = long_links()
         cuts = np.asarray([i for i in longs if i + 1 < (n - 1 if pin_end else n)], dtype=np.int64)
         if len(cuts) < 3:
@@ -452,12 +469,14 @@ def shorten_walk(
     pin_end: bool = False,
     deep: bool = True,
     kicks: bool = False,
+    deadline: float | None = None,
 ) -> list[Cell]:
     """A walk from ``walk[0]`` covering the same ``region`` cells, never longer than ``walk``.
 
     ``walk`` must start at the robot's cell and visit every ``region`` cell; with ``pin_end`` the result
     also ends where ``walk`` ends; ``deep`` adds the depth-2 (Lin–Kernighan) moves, worth their time
-    where revisits are many, and ``kicks`` (with ``deep``) an iterated local search on top (slowest, best).
+    where revisits are many, and ``kicks`` (with ``deep``) an iterated local search on top (slowest, best);
+    past ``deadline`` (:func:`time.perf_counter`) the search stops with what it has.
     ``traversable_nbrs`` is
     :func:`sarmesh.ncc.path_cover_walk.grid_neighbours` of ``traversable``.
     """
@@ -473,10 +492,10 @@ def shorten_walk(
             order.append(v)
     if pin_end and order[-1] != last:
         order.append(last)
-    if len(order) < 3:
+    if len(order) < 3 or (deadline is not None and time.perf_counter() > deadline):
         return walk
     d = _Metric(order, traversable, traversable_nbrs)
-    tour = _improve(list(range(len(order))), d, pin_end, deep, kicks)
+    tour = _improve(list(range(len(order))), d, pin_end, deep, kicks, deadline)
     out = [order[tour[0]]]
     for a, b in itertools.pairwise(tour):
         out.extend(path_between(order[a], order[b], traversable_nbrs))

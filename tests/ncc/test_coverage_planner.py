@@ -244,9 +244,13 @@ def test_bad_fleets_are_rejected() -> None:
         plan_coverage(mission, ground(10, [(0, 0)]), covered=np.ones((10, 10), dtype=bool))
 
 
-@pytest.mark.parametrize("seed", range(3))
-def test_replan_after_loss_keeping_own_cells(seed: int) -> None:
-    mission = mission_from_grid("t", maps.blocks(30, 0.17, seed), 1.0)
+@pytest.mark.parametrize(
+    ("seed", "kind", "budget_s"),
+    [(0, "blocks", None), (1, "blocks", None), (2, "blocks", None), (0, "salt", None), (0, "salt", 1e-9)],
+)
+def test_replan_after_loss_keeping_own_cells(seed: int, kind: str, budget_s: float | None) -> None:
+    """A budget that is already spent skips every search: the re-plan is still whole and valid."""
+    mission = mission_from_grid("t", getattr(maps, kind)(30, 0.17, seed), 1.0)
     plan = plan_coverage(mission, ground(30, SPREAD))
     covered = np.zeros(mission.grid.shape, dtype=bool)
     positions = []
@@ -257,11 +261,15 @@ def test_replan_after_loss_keeping_own_cells(seed: int) -> None:
         positions.append(half[-1])
     survivors = [PlannerRobot(f"r{i}", "ground", positions[i], 1.0, 1.0) for i in (0, 2)]
     full = plan_coverage(mission, survivors, covered=covered)
-    replan = plan_coverage(mission, survivors, covered=covered, previous=plan)
+    replan = plan_coverage(mission, survivors, covered=covered, previous=plan, budget_s=budget_s)
     remaining = mission.coverable() & ~covered
     assert not ((replan.owner >= 0) & ~remaining).any(), "covered cells must not be re-assigned"
     assert int((replan.owner >= 0).sum()) + len(replan.unreachable) == int(remaining.sum())
-    assert replan.makespan_s <= full.makespan_s  # the keep-own candidate is only taken when it is shorter
+    if budget_s is None:
+        assert replan.makespan_s <= full.makespan_s  # the keep-own candidate is only taken when it is shorter
+    else:
+        searched = plan_coverage(mission, survivors, covered=covered, previous=plan)
+        assert replan.makespan_s > searched.makespan_s, "the spent budget should have cut the walk search"
     trav = mission.traversable("ground")
     for i, rp in enumerate(replan.robots):
         assert rp.path[0] == positions[(0, 2)[i]]

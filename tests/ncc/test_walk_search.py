@@ -65,6 +65,12 @@ def test_raster_order_becomes_a_revisit_free_sweep() -> None:
     assert len(out) == 42 < len(walk)
 
 
+def test_no_search_past_the_deadline() -> None:
+    free = np.ones((6, 7), dtype=bool)
+    walk = raster_walk(6, 7)
+    assert shorten_walk(walk, free, free, grid_neighbours(free), deadline=0.0) == walk
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_shortened_walks_are_valid_and_shorter_on_single_cell_obstacles(seed: int) -> None:
     trav = maps.salt(30, 0.17, seed) == 0
