@@ -129,8 +129,8 @@ def _vision_toml(robot_port: int, outbox: str) -> str:
     return (
         f'[mission]\nid = "{MISSION}"\n\n'
         f'[zenoh]\nmode = "client"\nconnect = ["{endpoint(robot_port)}"]\nmulticast = false\n\n'
-        '[vision]\nrobot_id = "segway-1"\nsource = "synthetic://scene?objects=5&seed=3&victims=2"\n'
-        f'detectors = ["shape", "thermal"]\nframe = "mission"\noutbox_db = "{outbox}"\n'
+        '[vision]\nrobot_id = "segway-1"\nsource = "synthetic://scene?objects=5&seed=3&victims=2&people=1"\n'
+        f'detectors = ["shape", "thermal", "people"]\nframe = "mission"\noutbox_db = "{outbox}"\n'
         "pose_wait_s = 20\npose_max_age_s = 2\ndrain_timeout_s = 60\n\n"
         "[vision.mount]\nx_m = 0.30\nz_m = 0.60\n"
     )

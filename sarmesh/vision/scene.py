@@ -93,7 +93,30 @@ def shape_outline(kind: str, n_disc: int = 48) -> F64Array:
     if kind == "disc":
         a = np.linspace(0, 2 * np.pi, n_disc, endpoint=False)
         return np.stack([np.cos(a), np.sin(a)], 1)
+    if kind == "person":
+        return _person_outline()
     raise VisionError(f"unknown shape {kind!r}")
+
+
+def _person_outline() -> F64Array:
+    """A standing adult facing the camera, arms down, feet at y = -1 and the top of the head at y = +1
+    (so ``size_m`` is half the height). Proportions of eight head heights (Dalal & Triggs' pedestrians,
+    which the HOG people detector was trained on, are upright, full-body and mostly frontal)."""
+    right = [
+        (0.04, -1.0),
+        (0.16, -1.0),  # foot
+        (0.19, -0.05),  # hip
+        (0.20, 0.50),  # armpit
+        (0.24, -0.15),
+        (0.315, -0.15),  # hand
+        (0.30, 0.62),
+        (0.25, 0.675),  # shoulder
+        (0.06, 0.68),  # neck
+    ]
+    a = np.deg2rad(np.linspace(-60.0, 240.0, 13))
+    head = np.stack([0.095 * np.cos(a), 0.875 + 0.125 * np.sin(a)], 1)
+    left = [(-x, y) for x, y in reversed(right)]
+    return np.vstack([[(0.0, -0.12)], right, head, left]).astype(np.float64)
 
 
 SHAPES = ("square", "triangle", "hexagon", "star", "cross", "ell", "arrow", "disc")

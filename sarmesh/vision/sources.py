@@ -1,7 +1,8 @@
 """Camera sources by URL (family ``camera`` in :mod:`sarmesh.middleware.backends`).
 
-* ``synthetic://scene?objects=6&seed=1&victims=2&frames=0`` - rendered stereo + thermal pairs of known
-  objects (slowly drifting), with the rig's calibration and the ground truth;
+* ``synthetic://scene?objects=6&seed=1&victims=2&people=0&frames=0`` - rendered stereo + thermal pairs of
+  known objects (slowly drifting), with the rig's calibration and the ground truth; ``people`` adds standing
+  person silhouettes (at body temperature) 6 m and more away, behind the objects;
 * ``file:///dir?left=left_*.png&right=right_*.png`` - image sequences (sorted globs), or
   ``file:///path/left.mp4?right=/path/right.mp4`` - two videos;
 * ``v4l2:///dev/video0?right=/dev/video1&width=640&height=480&fps=15&fourcc=MJPG`` - two USB cameras
@@ -106,7 +107,7 @@ class _MonoSource(_Device):
 
 
 class SyntheticSource(_Source):
-    """Rendered frames of a random scene; ``victims`` of the objects are at 35 deg C."""
+    """Rendered frames of a random scene; ``victims`` of the objects are at 35 deg C, ``people`` stand behind."""
 
     def __init__(self, url: BackendURL) -> None:
         self.calibration = stereo_from_parameters(554.0, 0.230, 640, 480)
@@ -115,6 +116,13 @@ class SyntheticSource(_Source):
         victims = _int(url, "victims", 2)
         objs = random_scene(n, seed=seed, camera=self.calibration.left, right=self.calibration.right)
         self.objects = [replace(o, temperature_c=35.0 if k < victims else 20.0) for k, o in enumerate(objs)]
+        people = _int(url, "people", 0)
+        if not 0 <= people <= 4:
+            raise ConfigError(f"{url.raw}: people must be 0 to 4 (they stand side by side in view)")
+        for k in range(people):
+            # 1.76 m tall, side by side 1.6 m apart, feet about 1.2 m below the camera.
+            x, z = (k - (people - 1) / 2.0) * 1.6, 6.0 + 0.5 * k
+            self.objects.append(SceneObject("person", (x, 0.3, z), 0.88, colour_bgr=(60, 50, 45), temperature_c=34.0))
         self.pose = Pose(x_m=float(url.query.get("x", 0.0)), y_m=float(url.query.get("y", 0.0)), z_m=0.0, yaw_rad=0.0)
         self._i = 0
 

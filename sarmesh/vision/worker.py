@@ -214,9 +214,11 @@ class VisionWorker:
         if "marker" in self._detectors:
             m = self._detectors["marker"]
             found += locate_stereo(self.calib, m(left), m(right))
-        if "people" in self._detectors and self.counts["frames"] % max(1, self.config.people_every) == 0:
+        # From the first frame on (frames counts from 1), then every people_every-th.
+        if "people" in self._detectors and (self.counts["frames"] - 1) % max(1, self.config.people_every) == 0:
             p = self._detectors["people"]
-            found += locate_stereo(self.calib, p(left), p(right))
+            # HOG boxes sit on an 8 px stride: the boxes' own pixels give the disparity.
+            found += locate_stereo(self.calib, p(left), p(right), images=(left, right))
         return found
 
     def _pose_now(self) -> Pose | None:

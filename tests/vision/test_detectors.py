@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from sarmesh.errors import VisionError
+from sarmesh.vision.box_disparity import match_box
 from sarmesh.vision.calibration import StereoCalibration
 from sarmesh.vision.detection import locate_stereo, to_detection3d
 from sarmesh.vision.detectors.marker import MarkerDetector
@@ -68,3 +69,44 @@ def test_people_detector_runs_and_is_quiet_on_empty_scenes(rig: StereoCalibratio
     assert det(np.zeros((60, 40, 3), np.uint8)) == []
     with pytest.raises(VisionError):
         det(np.zeros((0, 0), np.uint8))
+
+
+@pytest.mark.parametrize(("x_m", "z_m"), [(-0.8, 4.0), (0.6, 5.0), (0.0, 6.0), (0.6, 8.0)])
+def test_people_detector_locates_a_standing_person(rig: StereoCalibration, x_m: float, z_m: float) -> None:
+    person = [SceneObject("person", (x_m, 0.3, z_m), 0.88, colour_bgr=(60, 50, 45))]
+    vl, vr = render(rig.left, person, noise_sigma=3.0), render(rig.right, person, noise_sigma=3.0, seed=1)
+    det = PeopleDetector()
+    left, right = det(vl.image), det(vr.image)
+    assert len(left) == 1 and len(right) == 1
+    (hit,) = locate_stereo(rig, left, right, images=(vl.image, vr.image))
+    assert hit.label == "person" and hit.kind == "victim" and hit.confidence > 0.5
+    # The boxes' centres alone put it up to ~20 % off in depth (HOG's 8 px stride); the boxes' pixels do not.
+    assert hit.position_m[2] == pytest.approx(z_m, rel=0.02)
+    assert hit.position_m[0] == pytest.approx(x_m, abs=0.05)
+
+
+def test_box_match_needs_texture_and_room(rig: StereoCalibration) -> None:
+    flat = np.full((480, 640, 3), 200, np.uint8)
+    assert match_box(flat, flat, (100, 100, 60, 120), (130.0, 160.0), (120.0, 160.0), (30.0, 12.0)) is None
+    scene = render(rig.left, [SceneObject("person", (0.0, 0.3, 5.0), 0.88)]).image
+    assert (
+        match_box(scene, scene, (630, 470, 40, 40), (635.0, 475.0), (630.0, 475.0), (5.0, 5.0)) is None
+    )  # 10x10 px left
+    u, v, score = match_box(scene, scene, (270, 140, 100, 200), (320.0, 240.0), (326.0, 243.0), (20.0, 8.0)) or (
+        0,
+        0,
+        0,
+    )
+    assert (u, v) == pytest.approx((320.0, 240.0), abs=0.3) and score > 0.99  # the same image: zero disparity
+
+
+def test_a_person_missed_in_the_right_image_is_found_there_by_its_pixels(rig: StereoCalibration) -> None:
+    person = [SceneObject("person", (0.6, 0.3, 5.0), 0.88, colour_bgr=(60, 50, 45))]
+    vl, vr = render(rig.left, person, noise_sigma=3.0), render(rig.right, person, noise_sigma=3.0, seed=1)
+    left = PeopleDetector()(vl.image)
+    assert locate_stereo(rig, left, []) == []  # boxes alone need a hit in both images
+    (hit,) = locate_stereo(rig, left, [], images=(vl.image, vr.image))
+    assert hit.position_m[2] == pytest.approx(5.0, rel=0.02)
+    # Nothing like the box in the right image: no guess.
+    blank = np.full_like(vr.image, 235)
+    assert locate_stereo(rig, left, [], images=(vl.image, blank)) == []

@@ -45,6 +45,23 @@ def test_synthetic_worker_publishes_valid_detections_in_the_mission_frame() -> N
     assert len({d.detection_id for d in got}) == len(got)
 
 
+def test_people_in_the_synthetic_scene_become_victims_where_they_stand() -> None:
+    got: list[Detection3D] = []
+    pose = Pose(x_m=0.0, y_m=0.0, z_m=0.0, yaw_rad=0.0)  # facing +x (east)
+    source = "synthetic://scene?objects=3&seed=3&victims=0&people=2&frames=1"
+    cfg = config_from_dict(_config(source=source, detectors=["people"], mount={"z_m": 1.5}))
+    with VisionWorker(cfg, got.append, pose_provider=lambda: pose) as w:
+        collect(w, 5)
+        truth = w.source.objects if isinstance(w.source, SyntheticSource) else []
+    people = sorted((d for d in got if d.label == "person"), key=lambda d: d.position_m[1])
+    standing = [o for o in truth if o.kind == "person"]
+    assert len(people) == len(standing) == 2
+    for d, o in zip(people, sorted(standing, key=lambda o: -o.centre_m[0]), strict=True):
+        # Camera z (forward) is mission x; camera x (right) is mission -y.
+        assert d.kind == "victim" and d.position_m[0] == pytest.approx(o.centre_m[2], rel=0.03)
+        assert d.position_m[1] == pytest.approx(-o.centre_m[0], abs=0.1)
+
+
 def test_without_a_pose_detections_stay_in_the_camera_frame() -> None:
     got: list[Detection3D] = []
     src = open_source("synthetic://scene?objects=3&seed=1&frames=1")
