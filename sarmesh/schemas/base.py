@@ -16,6 +16,9 @@ ID_RE = re.compile(ID_PATTERN)
 Id = Annotated[str, StringConstraints(pattern=ID_PATTERN)]
 Frac = Annotated[float, Field(ge=0.0, le=1.0)]
 NonNegInt = Annotated[int, Field(ge=0)]
+#: Finite floats for config sections (messages are finite through Message's config; sections say it per field).
+PosFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
+NonNegFloat = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
 StampMs = Annotated[int, Field(ge=0, description="milliseconds since the Unix epoch")]
 Text = Annotated[str, StringConstraints(max_length=512)]
 

@@ -66,6 +66,7 @@ from sarmesh.middleware.safety import EStopListener
 from sarmesh.middleware.session import Session
 from sarmesh.middleware.tasks import TaskContext
 from sarmesh.schemas import safety as safety_msgs
+from sarmesh.schemas.base import NonNegFloat, PosFloat
 from sarmesh.schemas.geometry import Cell, Pose, Twist
 from sarmesh.schemas.robot import (
     CameraCapability,
@@ -86,8 +87,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-PosFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
-NonNeg = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
 
 _TICK_S = 0.1  # task loops check the vehicle at 10 Hz
 _RESEND_S = 1.0  # position targets are held by ArduCopter; re-sent in case one was lost
@@ -113,9 +112,9 @@ class DroneAgentConfig(Section):
     source_system: Annotated[int, Field(ge=1, le=255)] = 255
     link_timeout_s: PosFloat = 3.0
     command_timeout_s: PosFloat = 1.0
-    connect_timeout_s: NonNeg = 30.0
-    link_loss_grace_s: NonNeg = 5.0
-    gps_wait_s: NonNeg = 30.0  # a task that needs a fix waits this long after start-up before it is refused
+    connect_timeout_s: NonNegFloat = 30.0
+    link_loss_grace_s: NonNegFloat = 5.0
+    gps_wait_s: NonNegFloat = 30.0  # a task that needs a fix waits this long after start-up before it is refused
     takeoff_altitude_m: PosFloat = 10.0
     survey_altitude_m: PosFloat = 20.0
     min_altitude_m: PosFloat = 2.0
@@ -135,10 +134,10 @@ class DroneAgentConfig(Section):
     gcs_failsafe_timeout_s: PosFloat = 5.0
     battery_low_action: Annotated[int, Field(ge=0, le=4)] = 2
     battery_critical_action: Annotated[int, Field(ge=0, le=4)] = 1
-    battery_low_volt: NonNeg = 10.5
-    battery_critical_volt: NonNeg = 9.9
-    battery_low_mah: NonNeg = 0.0
-    battery_critical_mah: NonNeg = 0.0
+    battery_low_volt: NonNegFloat = 10.5
+    battery_critical_volt: NonNegFloat = 9.9
+    battery_low_mah: NonNegFloat = 0.0
+    battery_critical_mah: NonNegFloat = 0.0
     # payload.drop is advertised only when payload_count > 0. "gripper": MAV_CMD_DO_GRIPPER (ArduPilot's
     # GRIP_ENABLE = 1); "servo": MAV_CMD_DO_SET_SERVO payload_release_pwm on SERVO<payload_servo>.
     payload_count: Annotated[int, Field(ge=0, le=64)] = 0

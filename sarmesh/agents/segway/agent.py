@@ -43,6 +43,7 @@ from sarmesh.middleware.capabilities import CallbackEStop, CapabilityImpl, Goto,
 from sarmesh.middleware.config import Section
 from sarmesh.middleware.session import Session
 from sarmesh.middleware.tasks import TaskContext
+from sarmesh.schemas.base import NonNegFloat, PosFloat
 from sarmesh.schemas.geometry import Cell, Pose, Twist
 from sarmesh.schemas.robot import (
     EStopCapability,
@@ -59,7 +60,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-PosFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 
 _FEEDBACK_PERIOD_S = 0.5
 # A bus-off is over in ~0.2 s (reopen, resync); telemetry keeps reporting it this long so 10 Hz
@@ -79,7 +79,7 @@ class SegwayAgentConfig(Section):
     goal_tolerance_m: PosFloat = 0.05
     sweep_width_m: PosFloat = 1.0
     robot_radius_m: PosFloat = 0.40
-    obstacle_margin_m: Annotated[float, Field(ge=0.0, allow_inf_nan=False)] = 0.15
+    obstacle_margin_m: NonNegFloat = 0.15
     # Planned clearance beyond radius + margin: absorbs map discretisation and tracking error, so the
     # driven track (not just the plan) keeps the margin.
     planning_clearance_m: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.1
