@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import os
 import re
-import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -24,8 +23,8 @@ from sarmesh.middleware.session import Session
 from sarmesh.ncc.panel_auth import add_operator
 from sarmesh.ncc.store import MissionStore
 from sarmesh.procs import ProcessGroup, agent_toml, endpoint, free_port, ncc_toml
-from sarmesh.schemas.detections import Detection3D
 from sarmesh.security import certs
+from tests.detections import detection3d
 
 pytestmark = pytest.mark.integration
 
@@ -119,19 +118,7 @@ def test_operator_drives_the_mission_from_a_real_browser(
                 # A victim reported on the mesh shows up; the operator confirms it.
                 observer.put(
                     keys.detections(mission, "spotter", "victim"),
-                    Detection3D(
-                        detection_id="v-1",
-                        robot_id="spotter",
-                        seq=1,
-                        stamp_ms=time.time_ns() // 1_000_000,
-                        kind="victim",
-                        label="person",
-                        confidence=0.9,
-                        frame="mission",
-                        position_m=(8.0, 5.0, 0.0),
-                        covariance_m2=(0.2, 0, 0, 0, 0.2, 0, 0, 0, 0.2),
-                        sensor="camera.thermal",
-                    ),
+                    detection3d("v-1", 8.0, 5.0, confidence=0.9),
                 )
                 entity = page.locator("#entities tr[data-entity]").first
                 entity.locator('button[data-action="confirmed"]').click()

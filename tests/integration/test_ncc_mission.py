@@ -25,6 +25,7 @@ from sarmesh.procs import Child, ProcessGroup, agent_toml, endpoint, free_port, 
 from sarmesh.schemas.detections import Detection3D, DetectionAck
 from sarmesh.schemas.geometry import Cell
 from sarmesh.schemas.ncc import CoverageAssignment, MapLayerDelta, MapLayerSnapshot
+from tests.detections import detection3d
 
 pytestmark = pytest.mark.integration
 
@@ -101,19 +102,7 @@ class Watch:
 
 
 def _det(det_id: str, x: float, y: float) -> Detection3D:
-    return Detection3D(
-        detection_id=det_id,
-        robot_id="spotter",
-        seq=1,
-        stamp_ms=time.time_ns() // 1_000_000,
-        kind="victim",
-        label="person",
-        confidence=0.7,
-        frame="mission",
-        position_m=(x, y, 0.0),
-        covariance_m2=(0.2, 0, 0, 0, 0.2, 0, 0, 0, 0.2),
-        sensor="camera.thermal",
-    )
+    return detection3d(det_id, x, y, confidence=0.7)
 
 
 def test_ncc_mission_survives_robot_and_ncc_loss(

@@ -32,6 +32,7 @@ from sarmesh.schemas.ncc import MapLayerSnapshot
 from sarmesh.schemas.robot import Health
 from sarmesh.schemas.tasks import SurveyParams
 from tests.agents.segway.simproc import SimProcess
+from tests.detections import detection3d
 
 pytestmark = pytest.mark.integration
 
@@ -221,17 +222,18 @@ def test_unknown_backend_scheme_is_a_config_error() -> None:
 
 
 def obstacle(robot: str, ident: str, x: float, y: float, frame: Frame = "mission") -> Detection3D:
-    return Detection3D(
-        detection_id=ident,
-        robot_id=robot,
-        seq=0,
-        stamp_ms=now_ms(),
+    cov = (0.01, 0.0, 0.0, 0.0, 0.01, 0.0, 0.0, 0.0, 0.01)
+    return detection3d(
+        ident,
+        x,
+        y,
+        robot,
         kind="obstacle",
         label="rubble",
         confidence=0.9,
         frame=frame,
-        position_m=(x, y, 0.0),
-        covariance_m2=(0.01, 0.0, 0.0, 0.0, 0.01, 0.0, 0.0, 0.0, 0.01),
+        seq=0,
+        covariance_m2=cov,
         sensor="camera.stereo",
     )
 

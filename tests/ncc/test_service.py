@@ -43,6 +43,7 @@ from sarmesh.schemas.robot import (
 )
 from sarmesh.schemas.tasks import SurveyParams, TaskRequest
 from tests.conftest import wait_routed
+from tests.detections import detection3d
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
 OPTIONS = NccOptions(join_wait_s=0.5, map_flush_s=0.05, ack_timeout_s=1.0, dispatch_retry_max_s=0.5)
@@ -376,19 +377,8 @@ def test_telemetry_from_unknown_robot_is_counted_and_ignored(rig: Rig) -> None:
 
 # --- detections --------------------------------------------------------------------------------------
 def _det(robot: str, det_id: str, x: float, y: float, frame: str = "mission") -> Detection3D:
-    return Detection3D(
-        detection_id=det_id,
-        robot_id=robot,
-        seq=1,
-        stamp_ms=_now(),
-        kind="victim",
-        label="person",
-        confidence=0.8,
-        frame=frame,
-        position_m=(x, y, 0.0),
-        covariance_m2=(0.1, 0, 0, 0, 0.1, 0, 0, 0, 0.1),
-        sensor="camera.stereo",
-    )
+    cov = (0.1, 0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 0.1)
+    return detection3d(det_id, x, y, robot, frame=frame, sensor="camera.stereo", covariance_m2=cov)
 
 
 def test_detections_are_stored_deduplicated_and_acked_after_commit(rig: Rig) -> None:
