@@ -220,6 +220,7 @@ def _improve(
         return d(tour[i], tour[i + 1]) if i + 1 < n else 0.0
 
     touched: list[int] = []  # positions next to links changed by the last moves
+    row, col = d.row, d.col  # hot loops below read coordinates directly (Manhattan bounds inline)
 
     def reverse(i: int, j: int) -> None:
         tour[i : j + 1] = tour[i : j + 1][::-1]
@@ -231,10 +232,11 @@ def _improve(
         """Apply a move that shortens the walk by more than ``need`` steps at a link touching position i."""
         a = tour[i]
         # Successor form: (a, a+), (c, c+) -> (a, c), (a+, c+).
+        near_a = d.near(a)
         if i + 1 < n:
             da = d(a, tour[i + 1])
             for c in d.order(a):
-                dac = d.near(a)[c]
+                dac = near_a[c]
                 if dac >= da:
                     break
                 j = pos[c]
@@ -245,7 +247,7 @@ def _improve(
                     continue
                 p, q = tour[lo + 1], (tour[hi + 1] if hi + 1 < n else -1)
                 old = link(lo) + link(hi) - need
-                if q >= 0 and dac + d.low(p, q) >= old:
+                if q >= 0 and dac + abs(row[p] - row[q]) + abs(col[p] - col[q]) >= old:
                     continue
                 new = dac + (d.within(p, q, old - dac) if q >= 0 else 0.0)
                 if new < old:
@@ -255,7 +257,7 @@ def _improve(
         if i >= 1:
             da = d(tour[i - 1], a)
             for c in d.order(a):
-                dac = d.near(a)[c]
+                dac = near_a[c]
                 if dac >= da:
                     break
                 j = pos[c]
@@ -263,7 +265,8 @@ def _improve(
                     continue
                 lo, hi = (i, j) if i < j else (j, i)
                 old = link(lo - 1) + link(hi - 1) - need
-                if dac + d.low(tour[lo - 1], tour[hi - 1]) >= old:
+                p, q = tour[lo - 1], tour[hi - 1]
+                if dac + abs(row[p] - row[q]) + abs(col[p] - col[q]) >= old:
                     continue
                 new = dac + d.within(tour[lo - 1], tour[hi - 1], old - dac)
                 if new < old:
@@ -272,7 +275,7 @@ def _improve(
         # Free end: (a, a+) -> (a, last), reversing the tail.
         if not pin_end and i + 1 < n - 1:
             last = tour[-1]
-            dl = d.near(a).get(last)
+            dl = near_a.get(last)
             if dl is not None and dl < link(i) - need:
                 reverse(i + 1, n - 1)
                 return True
@@ -321,10 +324,16 @@ def _improve(
         segs = [(st, st + ln - 1) for st in (i - 2, i - 1, i, i + 1) for ln in (1, 2, 3)]
         # Whole runs of unit links on either side of position i (the pieces the walk is made of).
         hi = i + 1
-        while hi + 1 < n and hi - i < _MAX_RUN and d.low(tour[hi], tour[hi + 1]) == 1:
+        while hi + 1 < n and hi - i < _MAX_RUN:
+            a, b = tour[hi], tour[hi + 1]
+            if abs(row[a] - row[b]) + abs(col[a] - col[b]) != 1:
+                break
             hi += 1
         lo = i
-        while lo - 1 >= 1 and i - lo < _MAX_RUN and d.low(tour[lo - 1], tour[lo]) == 1:
+        while lo - 1 >= 1 and i - lo < _MAX_RUN:
+            a, b = tour[lo - 1], tour[lo]
+            if abs(row[a] - row[b]) + abs(col[a] - col[b]) != 1:
+                break
             lo -= 1
         segs += [(i + 1, hi), (lo, i)]
         for s0, s1 in segs:
@@ -336,7 +345,7 @@ def _improve(
             nxt = tour[s1 + 1] if s1 + 1 < n else -1
             if nxt >= 0:
                 cut = d(prev, x) + d(y, nxt)
-                if cut - d.low(prev, nxt) <= 0:
+                if cut - (abs(row[prev] - row[nxt]) + abs(col[prev] - col[nxt])) <= 0:
                     continue
                 removed = cut - d.within(prev, nxt, cut)
             else:
@@ -345,8 +354,9 @@ def _improve(
                 continue
             best: tuple[float, int, bool] | None = None
             for end in (x, y):
+                near_end = d.near(end)
                 for p in d.order(end):
-                    if d.near(end)[p] >= removed:
+                    if near_end[p] >= removed:
                         break
                     k = pos[p]
                     if s0 - 1 <= k <= s1:
@@ -358,11 +368,20 @@ def _improve(
                         v = tour[kk + 1] if kk + 1 < n else -1
                         if v < 0 and pin_end:
                             continue
-                        base = d(u, v) if v >= 0 else 0.0
+                        ru, cu = row[u], col[u]
+                        if v < 0:
+                            base = 0.0
+                        elif abs(ru - row[v]) + abs(cu - col[v]) == 1:
+                            base = 1.0  # most links are unit steps: skip the metric call
+                        else:
+                            base = d(u, v)
                         for rev in (False, True):
                             first, final = (y, x) if rev else (x, y)
-                            if v >= 0 and d.low(u, first) + d.low(final, v) - base >= removed:
-                                continue
+                            if v >= 0:
+                                bound = abs(ru - row[first]) + abs(cu - col[first])
+                                bound += abs(row[final] - row[v]) + abs(col[final] - col[v])
+                                if bound - base >= removed:
+                                    continue
                             cost = d.within(u, first, removed + base) - base
                             if v >= 0:
                                 cost += d.within(final, v, removed + base)
