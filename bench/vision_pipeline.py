@@ -4,6 +4,7 @@ triangulatePoints) on the same frames, with the pairing accuracy of both."""
 
 from __future__ import annotations
 
+import dataclasses
 import statistics
 import time
 from typing import Any
@@ -175,6 +176,35 @@ def main() -> None:
     print("  pairing split (over every object in the scene, paired or not):")
     _split_report("ours", kinds_ours)
     _split_report("baseline", kinds_base)
+    robustness(calib, pipe)
+
+
+def robustness(calib: StereoCalibration, pipe: StereoPipeline) -> None:
+    """The same kind of frames with sensor noise (Gaussian, grey levels) and objects tilted up to 0.35 rad
+    away from facing the rig: pairing precision and recall, ours against the baseline."""
+    print("  robustness (8 frames each; pairs correct / reported, precision, recall of vertices):")
+    for noise, tilt in ((0.0, 0.0), (30.0, 0.0), (60.0, 0.0), (0.0, 0.35), (30.0, 0.35)):
+        acc = {"ours": np.zeros(3, int), "baseline": np.zeros(3, int)}
+        for seed in range(8):
+            objs = random_scene(5 + seed % 6, seed=300 + seed, depth_range_m=(0.8, 3.0))
+            rng = np.random.default_rng(seed)
+            if tilt:
+                objs = [
+                    dataclasses.replace(o, tilt_rad=(float(rng.uniform(-tilt, tilt)), float(rng.uniform(-tilt, tilt))))
+                    for o in objs
+                ]
+            views = (
+                render(calib.left, objs, noise_sigma=noise, seed=2 * seed),
+                render(calib.right, objs, noise_sigma=noise, seed=2 * seed + 1),
+            )
+            res = pipe.process(views[0].image, views[1].image)
+            acc["ours"] += _accuracy(calib, objs, views, [(o.uv_left, o.uv_right) for o in res.objects])
+            bres, _ = baseline(calib, views[0].image, views[1].image)
+            acc["baseline"] += _accuracy(calib, objs, views, [(a, b) for _, _, a, b in bres])
+        line = "; ".join(
+            f"{name} {a[0]}/{a[1]} {a[0] / max(a[1], 1):.1%} {a[0] / max(a[2], 1):.1%}" for name, a in acc.items()
+        )
+        print(f"    noise sigma {noise:>4.0f}, tilt <= {tilt:.2f} rad: {line}")
 
 
 if __name__ == "__main__":
