@@ -86,6 +86,11 @@ TLS_COOKIE = f"__Host-{COOKIE}"
 HSTS = "max-age=31536000"
 #: A certificate that expires sooner than this gets a warning at start.
 _EXPIRY_WARNING = dt.timedelta(days=7)
+_EXPORTS = {
+    "mission.geojson": "application/geo+json",
+    "entities.csv": "text/csv; charset=utf-8",
+    "report.md": "text/markdown; charset=utf-8",
+}
 _CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8", ".css": "text/css"}
 _CSP = (
     "default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' data:; connect-src 'self'; "
@@ -461,6 +466,31 @@ class ControlPanel:
             return {"entities": ents, "merges": merges, "states": list(STATES)}
 
         return self._call(build)
+
+    def export(self, name: str) -> tuple[bytes, str]:
+        """``/api/export/<name>``: the mission as the ``sarmesh mission report`` formats give it, from the live
+        store (``mission.geojson``: area, current assignments, coverage, tracks, entities; ``entities.csv``;
+        ``report.md``), and its content type."""
+        from sarmesh.ncc.export import dumps_geojson, entities_csv, markdown_report, mission_geojson
+
+        mission = self.service.mission
+        if name not in _EXPORTS:
+            raise HttpError(404, "not_found", f"no export {name[:40]!r}; there are {sorted(_EXPORTS)}")
+        if name == "mission.geojson" and mission.origin is None:
+            raise HttpError(409, "no_origin", "the mission has no geodetic origin: GeoJSON needs one")
+
+        def build(s: MissionState) -> str:
+            if name == "report.md":
+                return markdown_report(mission, s.store, s.registry)
+            if name == "entities.csv":
+                return entities_csv(s.registry, mission.origin)
+            plan = s.plan
+            ids = [rp.robot_id for rp in plan.robots] if plan is not None else []
+            owner = plan.owner if plan is not None else None
+            return dumps_geojson(mission_geojson(mission, s.registry, s.store, owner, ids))
+
+        self.count(f"export_{name.rpartition('.')[2]}")
+        return self._call(build).encode(), _EXPORTS[name]
 
     def events(self) -> dict[str, Any]:
         """``/api/events``: the newest mission events and operator actions (30 each, newest first)."""
@@ -841,6 +871,15 @@ class _Handler(BaseHTTPRequestHandler):
             self._allow(method, "GET")
             session = self._require_session()
             self._json(200, gets[path](session))
+            return
+        if path.startswith("/api/export/"):
+            self._allow(method, "GET")
+            self._require_session()
+            name = path[len("/api/export/") :]
+            body, ctype = self.panel.export(name)
+            # A download named after the mission; the name is from our own table, never from the request.
+            fname = f"{self.panel.service.session.mission}-{name}"
+            self._send(200, body, ctype, extra={"Content-Disposition": f'attachment; filename="{fname}"'})
             return
         if path == "/api/login":
             self._allow(method, "POST")

@@ -6,6 +6,7 @@ HTTPS uses a mission CA and an NCC certificate made by :mod:`sarmesh.security.ce
 from __future__ import annotations
 
 import base64
+import dataclasses
 import datetime as dt
 import http.client
 import io
@@ -27,6 +28,7 @@ from pydantic import ValidationError
 
 from sarmesh.cli import main as sarmesh_main
 from sarmesh.errors import ConfigError
+from sarmesh.geo import GeoOrigin
 from sarmesh.middleware import keys
 from sarmesh.middleware.session import Session
 from sarmesh.ncc import panel_auth
@@ -248,6 +250,60 @@ def test_fleet_and_map_show_the_robot_its_assignment_and_coverage(prig: PanelRig
     assert covered[0] == covered[2] == 1 and m["owners"] == ["r1"]
     assert m["covered_cells"] >= 3 and m["searchable_cells"] == 23
     assert 0 < m["covered_fraction"] <= 1
+
+
+def test_exports_download_the_live_mission(prig: PanelRig) -> None:
+    robot = prig.rig.robot("r1", 0.5, 0.5)
+    robot.wait_request()
+    _publish_victims(prig, ("a", 1.0, 1.0), ("far", 4.5, 3.0))
+    c = prig.client()
+    assert c.request("GET", "/api/export/report.md")[0] == 401  # a login first, like every read
+    c.login()
+    status, hdrs, body = c.request("GET", "/api/export/report.md")
+    assert status == 200 and hdrs["content-type"].startswith("text/markdown")
+    assert hdrs["content-disposition"] == f'attachment; filename="{prig.rig.mission_id}-report.md"'
+    report = body.decode()
+    assert report.startswith("# Mission report: small") and "entities: 2." in report
+    status, hdrs, body = c.request("GET", "/api/export/entities.csv")
+    rows = body.decode().splitlines()
+    assert status == 200 and rows[0].startswith("id,kind,state,x_m,y_m") and len(rows) == 3
+    assert {r.split(",")[1] for r in rows[1:]} == {"victim"}
+    # This mission has no geodetic origin: GeoJSON cannot be made, and the panel says why.
+    status, _, err = c.request("GET", "/api/export/mission.geojson")
+    assert status == 409 and err["reason"] == "no_origin"
+    status, _, err = c.request("GET", "/api/export/passwords.txt")
+    assert status == 404 and err["reason"] == "not_found"
+    assert c.request("POST", "/api/export/report.md", {})[0] == 405
+    assert prig.panel.stats()["export_md"] == 1 and prig.panel.stats()["export_csv"] == 1
+
+
+def test_geojson_export_carries_area_assignment_and_victims(
+    mission: str, session_factory: Callable[..., Session], tmp_path: Path
+) -> None:
+    located = dataclasses.replace(small_mission(), origin=GeoOrigin(47.37, 8.54, 420.0))
+    rig = Rig(mission, session_factory, tmp_path, located)
+    p: PanelRig | None = None
+    try:
+        p = PanelRig(rig, tmp_path)
+        rig.robot("r1", 0.5, 0.5).wait_request()
+        s = rig.factory(connect=(rig.port,))
+        wait_routed(rig.ncc_session, s)
+        s.put(keys.detections(rig.mission_id, "r1", "victim"), _det("r1", "v", 2.0, 1.0))
+        assert rig.service.wait_for(lambda st: len(st.registry) == 1, 10.0)
+        c = p.client()
+        c.login()
+        status, hdrs, body = c.request("GET", "/api/export/mission.geojson")
+        assert status == 200 and hdrs["content-type"] == "application/geo+json"
+        doc = json.loads(body)
+        layers = [f["properties"].get("layer") for f in doc["features"]]
+        assert layers.count("search_area") == 1 and layers.count("assignment") == 1
+        (victim,) = [f for f in doc["features"] if f["properties"].get("layer") == "victim"]
+        lon, lat = victim["geometry"]["coordinates"][:2]
+        assert abs(lat - 47.37) < 1e-3 and abs(lon - 8.54) < 1e-3
+    finally:
+        if p is not None:
+            p.panel.close()
+        rig.close()
 
 
 # --- operator actions ----------------------------------------------------------------------------
