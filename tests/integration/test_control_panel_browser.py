@@ -97,7 +97,7 @@ def test_operator_drives_the_mission_from_a_real_browser(
         with sync_api.sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=ARGS)
             try:
-                context = browser.new_context(viewport={"width": 1400, "height": 1000})
+                context = browser.new_context(viewport={"width": 1400, "height": 1000}, accept_downloads=True)
                 page = context.new_page()
                 page.set_default_timeout(15_000)
                 page.goto(url)
@@ -123,6 +123,11 @@ def test_operator_drives_the_mission_from_a_real_browser(
                 entity = page.locator("#entities tr[data-entity]").first
                 entity.locator('button[data-action="confirmed"]').click()
                 entity.locator("td.state", has_text="confirmed").wait_for()
+                # The operator downloads the report from the page's link: it has the confirmed victim.
+                with page.expect_download() as info:
+                    page.click("#export-report")
+                report = Path(info.value.path()).read_text(encoding="utf-8")
+                assert "| victim | confirmed |" in report, report
 
                 # E-STOP ALL: the robot's own telemetry says it stopped; so does the panel.
                 page.click("#estop-all-btn")
