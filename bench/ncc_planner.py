@@ -129,11 +129,16 @@ def timing() -> None:
 
 
 def half_way(
-    maker: Callable[[int, float, int], np.ndarray], seed: int
+    maker: Callable[[int, float, int], np.ndarray], seed: int, n: int = 50, k: int = 3
 ) -> tuple[MissionDefinition, CoveragePlan, np.ndarray, list[PlannerRobot]]:
-    """A 50×50 mission planned for 3 spread robots, what they covered half way, and the survivors of r1."""
-    mission = mission_from_grid("b", maker(50, 0.17, seed), 1.0)
-    robots = fleet(50, "spread")
+    """A n×n mission planned for k robots (3: the spread fleet; more: random starts), what they covered
+    half way, and the survivors of r1."""
+    mission = mission_from_grid("b", maker(n, 0.17, seed), 1.0)
+    if k == 3:
+        robots = fleet(n, "spread")
+    else:
+        cells_at = [tuple(int(v) for v in np.random.default_rng(seed + 100 * i).integers(0, n, 2)) for i in range(k)]
+        robots = [PlannerRobot(f"r{i}", "ground", (c[0], c[1]), 1.0, 1.0) for i, c in enumerate(cells_at)]
     plan = plan_coverage(mission, robots)
     half = plan.makespan_s / 2.0
     covered = np.zeros(mission.grid.shape, dtype=bool)
@@ -201,11 +206,12 @@ def dropout() -> None:
 
 def budget_effect() -> None:
     """The same drop-out with and without the re-plan budget, on both map kinds (unbudgeted = baseline)."""
-    print(f"re-plan budget {REPLAN_BUDGET_S} s vs none (drop-out half way, 5 seeds; baseline = no budget)")
-    for name, maker in (("blocks", blocks), ("cells", cells)):
+    print(f"re-plan budget {REPLAN_BUDGET_S} s vs none (drop-out half way; baseline = no budget)")
+    cases = (("blocks", blocks, SEEDS, 50, 3), ("cells", cells, SEEDS, 50, 3), ("200x200x8", blocks, range(2), 200, 8))
+    for name, maker, seeds, n, k in cases:
         out: dict[bool, list[tuple[float, float]]] = {True: [], False: []}
-        for seed in SEEDS:
-            mission, plan, covered, survivors = half_way(maker, seed)
+        for seed in seeds:
+            mission, plan, covered, survivors = half_way(maker, seed, n, k)
             for budgeted in (False, True):
                 t0 = time.perf_counter()
                 re = plan_coverage(
@@ -214,7 +220,8 @@ def budget_effect() -> None:
                 out[budgeted].append((time.perf_counter() - t0, re.makespan_s / re.lower_bound_s))
         (tb, rb), (tn, rn) = (list(zip(*out[b], strict=True)) for b in (True, False))
         print(
-            f"  {name:<6} makespan/bound mean {statistics.mean(rb):.4f} vs {statistics.mean(rn):.4f} "
+            f"  {name:<9} ({len(seeds)} seeds) makespan/bound mean {statistics.mean(rb):.4f} vs "
+            f"{statistics.mean(rn):.4f} "
             f"(worst {max(rb):.4f} vs {max(rn):.4f}); re-plan median {statistics.median(tb) * 1000:.0f} vs "
             f"{statistics.median(tn) * 1000:.0f} ms, worst {max(tb) * 1000:.0f} vs {max(tn) * 1000:.0f} ms "
             f"(time ratio {statistics.median(tb) / statistics.median(tn):.2f})"

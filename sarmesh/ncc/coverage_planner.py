@@ -463,7 +463,7 @@ def _keep_previous(
     lost = [rp.path for rp in previous.robots if rp.robot_id not in current]
     # The lost robots' planned walks, one after another: what is left of them is a ready orphan walk.
     orders = [[c for path in lost for c in path]] if lost else []
-    by_time = split_remaining(cover, own, starts, rates, mask, quick, polish, orphan_orders=orders)
+    by_time = split_remaining(cover, own, starts, rates, mask, quick, polish, orphan_orders=orders, deadline=deadline)
     late = deadline is not None and time.perf_counter() > deadline
     by_place = None if late else split_orphans_by_proximity(cover, own, starts, rates, mask, quick, polish)
     options = [s for s in (by_time, by_place) if s is not None]
@@ -697,8 +697,15 @@ def plan_coverage(
     # Re-plans with a previous plan weigh this split against keep-your-own ones: unsearched walks will do to
     # compare (the winner's slowest walks are searched below).
     search = not quick and previous is None
-    paths = walks(owner, search=search)
-    if balance_paths and k > 1 and not trimming and not tree_split:
+
+    def late() -> bool:
+        return deadline is not None and time.perf_counter() > deadline
+
+    def fresh(owner: npt.NDArray[np.int32]) -> tuple[npt.NDArray[np.int32], list[list[Cell]]]:
+        """This split's walks, after one round correcting its targets by the walks' revisits and transit."""
+        paths = walks(owner, search=search)
+        if not balance_paths or k == 1 or trimming or tree_split or late():
+            return owner, paths
         # Revisits and transit differ per region: shift targets so walk times, not sizes, balance.
         extra = np.array([len(p) - int(((owner == i) & cover).sum()) for i, p in enumerate(paths)], dtype=float)
         rate = np.asarray(rates)
@@ -715,15 +722,34 @@ def plan_coverage(
                 old = max(len(p) / rt for p, rt in zip(paths, rates, strict=True))
                 new = max(len(p) / rt for p, rt in zip(paths2, rates, strict=True))
                 if new < old:
-                    owner, paths = owner2, paths2
-    kept = _keep_previous(previous, robots, cover, elig, starts, rates, trav, nbrs, trimming, deadline)
+                    return owner2, paths2
+        return owner, paths
+
+    def keep_own() -> RemainingSplit | None:
+        return _keep_previous(previous, robots, cover, elig, starts, rates, trav, nbrs, trimming, deadline)
+
+    kept: RemainingSplit | None
+    if deadline is None:
+        owner, paths = fresh(owner)
+        kept = keep_own()
+    else:
+        # Under a budget the keep-your-own candidate (nearly always the shorter after a drop-out) goes
+        # first; the fresh split's walks only when time is left, or when there is no such candidate.
+        kept = keep_own()
+        if kept is None or not late():
+            owner, paths = fresh(owner)
+        else:
+            paths = [list(p) for p in kept.paths]
+            owner = kept.owner
+            notes.append("kept each robot's remaining cells; split the orphaned cells by remaining time")
+            kept = None
     if kept is not None:
         old_t = max(len(p) / rt for p, rt in zip(paths, rates, strict=True))
         new_t = max(len(p) / rt for p, rt in zip(kept.paths, rates, strict=True))
         if new_t < old_t:
             owner, paths = kept.owner, [list(p) for p in kept.paths]
             notes.append("kept each robot's remaining cells; split the orphaned cells by remaining time")
-    if previous is not None and k > 1 and not trimming and len(trav) == 1:
+    if previous is not None and k > 1 and not trimming and len(trav) == 1 and not late():
         # A re-plan's regions need not be connected: cut the walks elsewhere where that ends them sooner.
         ((mask,),) = (tuple(trav.values()),)
         ((mask_nbrs,),) = (tuple(nbrs.values()),)
@@ -743,7 +769,7 @@ def plan_coverage(
     searched: set[int] = set()
     while True:
         slowest = max(range(k), key=lambda i: len(paths[i]) / rates[i])
-        if slowest in searched or (deadline is not None and time.perf_counter() > deadline):
+        if slowest in searched or late():
             break
         searched.add(slowest)
         r = robots[slowest]

@@ -18,6 +18,7 @@ Units: cells and seconds, as in :mod:`sarmesh.ncc.coverage_planner`.
 from __future__ import annotations
 
 import itertools
+import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -69,6 +70,7 @@ def split_remaining(
     walk: Walker,
     polish: Polisher | None = None,
     orphan_orders: Sequence[Sequence[Cell]] = (),
+    deadline: float | None = None,
 ) -> RemainingSplit | None:
     """Split ``cover`` among survivors that keep ``own[i]`` (⊆ cover); None if some cover cell is unreachable.
 
@@ -76,8 +78,13 @@ def split_remaining(
     coverage walk to use; ``polish(path, region)``, if given, may shorten a walk that covers ``region``.
     ``orphan_orders`` are visiting orders worth cutting besides a fresh walk over the orphaned cells (e.g. a
     lost robot's planned walk): their orphaned cells, in first-visit order, threaded by shortest transits;
-    an order that misses some orphaned cell is ignored.
+    an order that misses some orphaned cell is ignored. Past ``deadline`` (:func:`time.perf_counter`) each
+    survivor's walk is its own walk, a transit and its segment (no other walks are built), in one round.
     """
+
+    def late() -> bool:
+        return deadline is not None and time.perf_counter() > deadline
+
     k = len(starts)
     mine = np.zeros(cover.shape, dtype=bool)
     walks: list[list[Cell]] = []
@@ -178,15 +185,18 @@ def split_remaining(
                     seg = seg[::-1]
                 priced[i] = lens[i] + max(min(dq[i, s0], dq[i, s1 - 1]) - 1.0, 0.0) + len(seg)
                 own_first = paths[i] + _join(paths[i][-1], seg, traversable)
-                # Alternatives the cut did not price: segment first, then the own cells; or one walk of both.
-                lead = [starts[i], *_join(starts[i], seg, traversable)]
                 rest = own[i] & cover & (own_owner == i)
-                seg_first = lead + walk(rest, lead[-1])[1:] if rest.any() else lead
                 region = rest.copy()
                 for c in seg:
                     if pool[c] and own_owner[c] < 0:
                         own_owner[c] = i
                         region[c] = True
+                if late():
+                    paths[i] = own_first  # the walk the cut priced; the others cost new walks
+                    continue
+                # Alternatives the cut did not price: segment first, then the own cells; or one walk of both.
+                lead = [starts[i], *_join(starts[i], seg, traversable)]
+                seg_first = lead + walk(rest, lead[-1])[1:] if rest.any() else lead
                 merged = walk(region, starts[i])
                 paths[i] = min((own_first, seg_first, merged), key=len)
             return own_owner, paths, [len(p) - pr for p, pr in zip(paths, priced, strict=True)]
@@ -206,6 +216,8 @@ def split_remaining(
             if result is not None and span >= result[0]:
                 break
             result = (span, own_owner, paths)
+            if late():
+                break
             corr = corr + np.asarray(miss)
         return result
 

@@ -216,14 +216,18 @@ def test_replan_after_loss_splits_only_uncovered_area() -> None:
         assert abs(len(rp.cells) - rp.target_cells) <= max(0.02 * rp.target_cells, 1.0)
 
 
-def test_join_gets_a_share_of_uncovered() -> None:
+@pytest.mark.parametrize("budget_s", [None, 1e-9])
+def test_join_gets_a_share_of_uncovered(budget_s: float | None) -> None:
+    """A newcomer has no cells to keep: even with the budget spent, the fresh split is made and shared."""
     mission = mission_from_grid("t", maps.blocks(30, 0.17, 4), 1.0)
+    before = plan_coverage(mission, ground(30, [(10, 0), (10, 29)]))
     covered = np.zeros(mission.grid.shape, dtype=bool)
     covered[:10] = True
     robots = [*ground(30, [(10, 0), (10, 29)]), PlannerRobot("new", "ground", (29, 15), 1.0, 1.0)]
-    plan = plan_coverage(mission, robots, covered=covered)
+    plan = plan_coverage(mission, robots, covered=covered, previous=before, budget_s=budget_s)
     remaining = int((mission.coverable() & ~covered).sum())
     assert abs(len(plan.robot("new").cells) - remaining / 3) <= 0.02 * remaining / 3 + 1
+    assert int((plan.owner >= 0).sum()) + len(plan.unreachable) == remaining
 
 
 def test_bad_fleets_are_rejected() -> None:
