@@ -684,7 +684,7 @@ def plan_coverage(
             if key not in done_walks:
                 # Unchanged regions (e.g. in the share-correction round) keep their walk.
                 done_walks[key] = (
-                    _best_walk(region, trav[r.platform], starts[i], nbrs[r.platform], search=search)
+                    _best_walk(region, trav[r.platform], starts[i], nbrs[r.platform], search=search, deadline=deadline)
                     if region.any()
                     else [starts[i]]
                 )
