@@ -310,7 +310,9 @@ class ControlPanel:
         self.tls = tls
         self.scheme = "https" if tls is not None else "http"
         self.cookie_name = TLS_COOKIE if tls is not None else COOKIE
-        self.sessions = SessionTable(section.session_ttl_s)
+        self.sessions = SessionTable(
+            section.session_ttl_s, db_path=service.state.store.path, accept=lambda name: name in operators.names()
+        )
         # Per name, and (looser, since operators share a laptop) per client address.
         self.throttle_name = LoginThrottle(section.login_max_failures, section.login_window_s)
         self.throttle_addr = LoginThrottle(4 * section.login_max_failures, section.login_window_s)
@@ -618,6 +620,7 @@ class ControlPanel:
         self._server.server_close()
         self._thread.join(timeout=5.0)
         self._estop.close()
+        self.sessions.close()
 
     def __enter__(self) -> Self:
         return self

@@ -16,17 +16,22 @@ from __future__ import annotations
 import base64
 import hashlib
 import hmac
+import logging
 import os
 import re
 import secrets
+import sqlite3
 import threading
 import time
 import tomllib
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 from sarmesh.errors import ConfigError
+
+log = logging.getLogger(__name__)
 
 #: OWASP's 2023 figure for PBKDF2-HMAC-SHA256.
 DEFAULT_ITERATIONS = 600_000
@@ -192,13 +197,36 @@ class OperatorSession:
 
 
 class SessionTable:
-    """Live operator sessions (thread-safe). Oldest are evicted beyond ``max_sessions``."""
+    """Operator sessions (thread-safe). Oldest are evicted beyond ``max_sessions``.
 
-    def __init__(self, ttl_s: float, max_sessions: int = 256) -> None:
+    With ``db_path`` (the mission database, whose schema has ``panel_sessions``) sessions outlive the NCC
+    process: an NCC killed and restarted keeps its operators logged in, so the E-STOP button on a page they
+    already have open still works. The database holds the cookie token's SHA-256 only (a copy of the file
+    gives no session); the CSRF token is kept as it is, being no secret without the cookie.
+    """
+
+    def __init__(
+        self,
+        ttl_s: float,
+        max_sessions: int = 256,
+        db_path: Path | None = None,
+        accept: Callable[[str], bool] | None = None,
+    ) -> None:
         self.ttl_s = ttl_s
         self._max = max_sessions
         self._lock = threading.Lock()
         self._sessions: dict[str, OperatorSession] = {}
+        # A stored session is taken back only for an operator the (possibly edited) operators file still has.
+        self._accept = accept or (lambda name: True)
+        self._db: sqlite3.Connection | None = None
+        if db_path is not None:
+            try:
+                # Its own connection: the mission store's belongs to the NCC's state thread.
+                self._db = sqlite3.connect(str(db_path), isolation_level=None, check_same_thread=False)
+                self._db.execute("PRAGMA busy_timeout=5000")
+                self._db.execute("DELETE FROM panel_sessions WHERE expires_ms <= ?", (_now_ms(),))
+            except sqlite3.Error as exc:
+                raise ConfigError(f"operator sessions in {db_path}: {exc}") from exc
 
     def create(self, operator: str) -> OperatorSession:
         """A new session for ``operator``."""
@@ -213,8 +241,12 @@ class SessionTable:
         with self._lock:
             self._purge(now)
             while len(self._sessions) >= self._max:
-                del self._sessions[next(iter(self._sessions))]
+                self._forget(next(iter(self._sessions)))
             self._sessions[s.token] = s
+            self._write(
+                "INSERT OR REPLACE INTO panel_sessions VALUES (?, ?, ?, ?)",
+                (_digest(s.token), operator, s.csrf, s.expires_wall_ms),
+            )
         return s
 
     def get(self, token: str | None) -> OperatorSession | None:
@@ -222,22 +254,71 @@ class SessionTable:
         if not token:
             return None
         with self._lock:
-            s = self._sessions.get(token)
+            s = self._sessions.get(token) or self._restore(token)
             if s is None:
                 return None
             if time.monotonic() >= s.expires_monotonic_s:
-                del self._sessions[token]
+                self._forget(token)
                 return None
             return s
 
     def drop(self, token: str) -> None:
         """Log out."""
         with self._lock:
-            self._sessions.pop(token, None)
+            self._forget(token)
+
+    def close(self) -> None:
+        """Close the database connection (sessions stay stored for the next NCC). Idempotent."""
+        with self._lock:
+            if self._db is not None:
+                self._db.close()
+                self._db = None
+
+    def _restore(self, token: str) -> OperatorSession | None:
+        if self._db is None:
+            return None
+        try:
+            row = self._db.execute(
+                "SELECT operator, csrf, expires_ms FROM panel_sessions WHERE token_sha256 = ?", (_digest(token),)
+            ).fetchone()
+        except sqlite3.Error as exc:
+            log.warning("operator sessions: cannot read the database: %s", exc)
+            return None
+        if row is None:
+            return None
+        operator, csrf, expires_ms = str(row[0]), str(row[1]), int(row[2])
+        left_s = (expires_ms - _now_ms()) / 1000.0
+        if left_s <= 0 or not self._accept(operator):
+            self._write("DELETE FROM panel_sessions WHERE token_sha256 = ?", (_digest(token),))
+            return None
+        s = OperatorSession(token, operator, csrf, time.monotonic() + left_s, expires_ms)
+        self._sessions[token] = s
+        return s
+
+    def _forget(self, token: str) -> None:
+        self._sessions.pop(token, None)
+        self._write("DELETE FROM panel_sessions WHERE token_sha256 = ?", (_digest(token),))
+
+    def _write(self, sql: str, args: tuple[object, ...]) -> None:
+        if self._db is None:
+            return
+        try:
+            self._db.execute(sql, args)
+        except sqlite3.Error as exc:
+            # The session still works in this process; it would only not survive a restart.
+            log.warning("operator sessions: cannot write the database: %s", exc)
 
     def _purge(self, now: float) -> None:
         for t in [t for t, s in self._sessions.items() if now >= s.expires_monotonic_s]:
-            del self._sessions[t]
+            self._forget(t)
+
+
+def _digest(token: str) -> str:
+    return hashlib.sha256(token.encode()).hexdigest()
+
+
+def _now_ms() -> int:
+    return time.time_ns() // 1_000_000
 
 
 class LoginThrottle:

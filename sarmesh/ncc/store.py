@@ -58,6 +58,8 @@ CREATE TABLE IF NOT EXISTS operator_actions (
 CREATE TABLE IF NOT EXISTS events (
     id INTEGER PRIMARY KEY AUTOINCREMENT, stamp_ms INTEGER NOT NULL, level TEXT NOT NULL, source TEXT NOT NULL,
     message TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS panel_sessions (
+    token_sha256 TEXT PRIMARY KEY, operator TEXT NOT NULL, csrf TEXT NOT NULL, expires_ms INTEGER NOT NULL);
 """
 
 RegistryOp = Literal["merge", "unmerge", "detach", "set_state"]

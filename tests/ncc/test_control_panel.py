@@ -197,6 +197,36 @@ def test_logins_are_throttled_after_repeated_failures(prig: PanelRig) -> None:
     assert prig.panel.stats()["refused_bad_login"] == 12
 
 
+def test_operators_stay_logged_in_across_an_ncc_restart(prig: PanelRig, tmp_path: Path) -> None:
+    alice, bob, gone = prig.client(), prig.client(), prig.client()
+    assert alice.login() == bob.login("bob", "bobs password") == gone.login() == 200
+    assert gone.request("POST", "/api/logout", {})[0] == 200
+    token = (alice.cookie or "").split("=", 1)[1]
+    prig.panel.close()
+    prig.rig.restart()
+    # While the NCC was down, bob was taken out of the operators file.
+    prig.operators_file.write_text("")
+    add_operator(prig.operators_file, "alice", PASSWORD, iterations=FAST)
+    panel = ControlPanel(prig.rig.service, prig.section, load_operators(prig.section, tmp_path))
+    try:
+        for c in (alice, bob, gone):
+            c.port = panel.port
+        status, _, info = alice.request("GET", "/api/session")
+        assert status == 200 and info["operator"] == "alice"
+        # The page alice had open still stops every robot: same cookie, same CSRF token.
+        status, _, data = alice.request("POST", "/api/estop", {"reason": "after the restart"})
+        assert status == 200 and data["engaged"]
+        assert bob.request("GET", "/api/session")[0] == 401  # no longer an operator
+        assert gone.request("GET", "/api/session")[0] == 401  # logged out before the restart
+        # The database holds digests of the tokens, never a token.
+        with MissionStore(prig.rig.db) as store:
+            rows = store.db.execute("SELECT token_sha256, operator FROM panel_sessions").fetchall()
+        assert [r[1] for r in rows] == ["alice"] and token not in {r[0] for r in rows}
+        assert token.encode() not in prig.rig.db.read_bytes()
+    finally:
+        panel.close()
+
+
 def test_sessions_expire(monkeypatch: pytest.MonkeyPatch) -> None:
     now = [1000.0]
     monkeypatch.setattr(panel_auth, "time", SimpleNamespace(monotonic=lambda: now[0], time=time.time))
