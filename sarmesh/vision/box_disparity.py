@@ -15,6 +15,7 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
+from sarmesh.errors import VisionError
 from sarmesh.vision._types import AnyArray
 
 _COARSE_MAX_PX = 64  # the coarse pass shrinks the template to at most this height
@@ -61,6 +62,8 @@ def match_box(
     objects already are); None when the box is too small, nothing correlates, or (with ``unique``) a second
     place half a box or more away correlates within ``unique`` of the best."""
     gl, gr = _gray(left), _gray(right)
+    if gl.shape != gr.shape:
+        raise VisionError(f"left and right images differ in size: {gl.shape} vs {gr.shape}")
     ih, iw = gl.shape
     x, y, w, h = box_px
     x0, y0, x1, y1 = max(x, 0), max(y, 0), min(x + w, iw), min(y + h, ih)

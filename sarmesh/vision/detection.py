@@ -144,7 +144,7 @@ def _search_epipolar(
     """The right-image point of a left hit found by its pixels alone, on the segment of its epipolar line
     that the depth range projects to (clipped to the image), outside the ``taken_u`` columns."""
     ray = np.append(calib.left.normalised(np.array([hit.centre_px]))[0], 1.0)
-    # The far end is capped: past ~50 m of disparity range the segment is a few pixels long anyway.
+    # Far depths all project within a pixel of the point at infinity: 10 km stands in for an open range.
     near, far = depth_range_m[0], min(depth_range_m[1], 1e4)
     world = (np.stack([ray * near, ray * far]) - calib.left.t) @ calib.left.R  # left camera frame -> world
     ends = calib.right.project(world)
