@@ -89,14 +89,13 @@ def test_box_match_needs_texture_and_room(rig: StereoCalibration) -> None:
     flat = np.full((480, 640, 3), 200, np.uint8)
     assert match_box(flat, flat, (100, 100, 60, 120), (130.0, 160.0), (120.0, 160.0), (30.0, 12.0)) is None
     scene = render(rig.left, [SceneObject("person", (0.0, 0.3, 5.0), 0.88)]).image
-    assert (
-        match_box(scene, scene, (630, 470, 40, 40), (635.0, 475.0), (630.0, 475.0), (5.0, 5.0)) is None
-    )  # 10x10 px left
-    u, v, score = match_box(scene, scene, (270, 140, 100, 200), (320.0, 240.0), (326.0, 243.0), (20.0, 8.0)) or (
-        0,
-        0,
-        0,
-    )
+    corner = match_box(scene, scene, (630, 470, 40, 40), (635.0, 475.0), (630.0, 475.0), (5.0, 5.0))
+    assert corner is None  # 10x10 px of the box are inside the image
+    with pytest.raises(VisionError, match="differ in size"):
+        match_box(scene, scene[:, :320], (100, 100, 60, 120), (130.0, 160.0), (120.0, 160.0), (30.0, 12.0))
+    hit = match_box(scene, scene, (270, 140, 100, 200), (320.0, 240.0), (326.0, 243.0), (20.0, 8.0))
+    assert hit is not None
+    u, v, score = hit
     assert (u, v) == pytest.approx((320.0, 240.0), abs=0.3) and score > 0.99  # the same image: zero disparity
 
 
