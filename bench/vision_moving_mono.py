@@ -88,6 +88,30 @@ def main() -> None:
     t_rig = _median_time(lambda: pipe.process(la, rb), 40)
     print(f"  time per pair: moving mono {t_mono * 1e3:.2f} ms, fixed-rig stereo {t_rig * 1e3:.2f} ms (baseline)")
     print(f"  ratio moving mono / fixed rig: {t_mono / t_rig:.2f}x (the rig is rebuilt from the two poses per pair)")
+    latency(mono)
+
+
+def latency(mono: MovingMonoStereo) -> None:
+    """A camera that stamps its frames 120 ms after exposure, on a drone flying at 8 m/s: the pose taken at
+    the stamp (baseline) against the pose at stamp minus the latency (``[vision] camera_latency_ms``)."""
+    speed, late_s, step_s = 8.0, 0.12, 0.25
+    rows: dict[str, list[float]] = {"pose at the stamp (baseline)": [], "pose at stamp - latency": []}
+    for seed in range(10):
+        objs = ground_scene(8, area_m=(-8.0, -6.0, 8.0, 6.0), seed=seed, size_m=(0.6, 1.0), gap_m=0.6)
+        centres = [o.centroid_m() for o in objs]
+        at = [Pose(x_m=-1.0 + speed * t, y_m=0.0, z_m=ALT_M, yaw_rad=0.0) for t in (0.0, step_s)]
+        late = [Pose(x_m=p.x_m + speed * late_s, y_m=0.0, z_m=ALT_M, yaw_rad=0.0) for p in at]
+        images = [render(mono.camera_at(p), objs).image for p in at]
+        for name, poses in zip(rows, (late, at), strict=True):
+            res, cam_a = mono.process(images[0], poses[0], images[1], poses[1])
+            if res.objects:
+                for q in mission_points(cam_a, np.stack([o.centroid_m for o in res.objects])):
+                    rows[name].append(min(float(np.hypot(*(q - c)[:2])) for c in centres))
+    print(f"  camera latency {late_s * 1000:.0f} ms at {speed:g} m/s, {ALT_M:g} m up, 2 m baseline:")
+    base = statistics.median(rows["pose at the stamp (baseline)"])
+    for name, errs in rows.items():
+        med = statistics.median(errs)
+        print(f"    {name:<30} horizontal error median {med * 100:6.1f} cm (ratio to baseline {med / base:.3f})")
 
 
 if __name__ == "__main__":

@@ -82,6 +82,9 @@ class WorkerConfig:
     min_baseline_m: float = 1.0
     #: Moving mono: a kept frame older than this (s) is replaced rather than paired (the scene may change).
     max_pair_gap_s: float = 5.0
+    #: Moving mono: how long after its exposure a frame is stamped (ms; a USB camera's host timestamp is
+    #: typically 30-150 ms late). Poses are looked up at stamp minus this: at 8 m/s, 100 ms is 0.8 m.
+    camera_latency_ms: float = 0.0
 
 
 def config_from_dict(doc: dict[str, object]) -> WorkerConfig:
@@ -118,6 +121,9 @@ def config_from_dict(doc: dict[str, object]) -> WorkerConfig:
         raise ConfigError(f"[vision]: frame must be 'mission' or 'camera', got {cfg.frame!r}")
     if cfg.mode not in ("stereo", "moving_mono"):
         raise ConfigError(f"[vision]: mode must be 'stereo' or 'moving_mono', got {cfg.mode!r}")
+    lat = cfg.camera_latency_ms
+    if not isinstance(lat, int | float) or isinstance(lat, bool) or not 0 <= lat <= 2000:
+        raise ConfigError(f"[vision]: camera_latency_ms must be a number of ms in [0, 2000], got {lat!r}")
     for name, hi in (("min_baseline_m", 1000.0), ("max_pair_gap_s", 3600.0)):
         value = getattr(cfg, name)
         if not isinstance(value, int | float) or isinstance(value, bool) or not 0 < value <= hi:
@@ -230,14 +236,16 @@ class VisionWorker:
         assert self.mono is not None
         image = check_image(frame.image, channels=(1, 3))
         pose = frame.pose
+        # A source that knows its pose (synthetic) stamps the exposure; a camera stamps it late.
+        captured_ms = frame.stamp_ms if pose is not None else frame.stamp_ms - round(self.config.camera_latency_ms)
         if pose is None and self.pose_at is not None:
-            pose = self.pose_at(frame.stamp_ms)
+            pose = self.pose_at(captured_ms)
         if pose is None:
             self.counts["no_pose"] += 1
             return [], None, 0
-        here = _Kept(image, frame.thermal, pose, self.mono.camera_at(pose), frame.stamp_ms)
+        here = _Kept(image, frame.thermal, pose, self.mono.camera_at(pose), captured_ms)
         kept = self._kept
-        if kept is None or frame.stamp_ms - kept.stamp_ms > 1000 * self.config.max_pair_gap_s:
+        if kept is None or here.stamp_ms - kept.stamp_ms > 1000 * self.config.max_pair_gap_s:
             self._kept = here
             return [], None, 0
         if np.linalg.norm(here.camera.centre_m - kept.camera.centre_m) < self.config.min_baseline_m:

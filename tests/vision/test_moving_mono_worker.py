@@ -19,7 +19,10 @@ from sarmesh.schemas.detections import Detection3D
 from sarmesh.schemas.geometry import Pose
 from sarmesh.schemas.robot import Telemetry
 from sarmesh.schemas.samples import samples
+from sarmesh.vision.camera import PinholeCamera
 from sarmesh.vision.mesh_link import PoseTracker
+from sarmesh.vision.mission_frame import CameraMount, camera_pose
+from sarmesh.vision.scene import render
 from sarmesh.vision.sources import GroundSceneSource, MonoFrame, _MonoSource, open_source
 from sarmesh.vision.worker import VisionWorker, collect, config_from_dict
 
@@ -230,3 +233,55 @@ def test_scene_centroid_is_the_outline_area_centroid() -> None:
     cv2.fillPoly(mask, [np.round((v - lo) * 1000).astype(np.int32)], 1)
     ys, xs = np.nonzero(mask)
     assert np.allclose(np.array([xs.mean(), ys.mean()]) / 1000 + lo, c[:2], atol=0.003)
+
+
+class _LateCamera(_MonoSource):
+    """A downward camera on a drone flying east at 8 m/s, 10 frames a second, whose frames carry no pose and
+    are stamped ``late_ms`` after their exposure (as a USB camera's host timestamp is)."""
+
+    SPEED = 8.0
+
+    def __init__(self, late_ms: int) -> None:
+        ground = GroundSceneSource(open_source_url("synthetic-ground://s?objects=8&seed=4&area=0,0,40,30&fps=0"))
+        self.camera, self.objects, self.late_ms = ground.camera, ground.objects, late_ms
+        self.mount = CameraMount(**DOWN)
+        self.k = 0
+
+    @classmethod
+    def pose(cls, t_ms: float) -> Pose:
+        return Pose(x_m=-4.0 + cls.SPEED * t_ms / 1000.0, y_m=15.0, z_m=18.0, yaw_rad=0.0)
+
+    def read(self) -> MonoFrame | None:
+        if self.k >= 60:
+            return None
+        exposed_ms = 1_000_000 + 100 * self.k
+        self.k += 1
+        R, t = camera_pose(self.pose(exposed_ms - 1_000_000), self.mount)
+        assert self.camera is not None
+        c = self.camera
+        image = render(PinholeCamera(c.K, R, t, c.width, c.height), self.objects).image
+        return MonoFrame(image, exposed_ms + self.late_ms)
+
+
+@pytest.mark.parametrize(("compensate", "limit_m"), [(True, 0.15), (False, None)])
+def test_camera_latency_is_taken_off_the_stamp_before_the_pose_lookup(compensate: bool, limit_m: float | None) -> None:
+    late = 120
+    tracker = PoseTracker(history=512)
+    for k in range(140):  # 20 Hz telemetry along the same flight, stamped on the robot's clock
+        ms = 1_000_000 + 50 * k
+        t = samples()["Telemetry"]
+        assert isinstance(t, Telemetry)
+        tracker.on_telemetry(t.model_copy(update={"stamp_ms": ms, "pose": _LateCamera.pose(ms - 1_000_000)}), "k")
+    src = _LateCamera(late)
+    got: list[Detection3D] = []
+    cfg = config_from_dict(_mono(camera_latency_ms=late if compensate else 0, detectors=["shape"]))
+    with VisionWorker(cfg, got.append, pose_at=tracker.at, source=src) as w:
+        collect(w, 100)
+    centres = [o.centroid_m() for o in src.objects]
+    errors = [min(float(np.hypot(*(np.array(d.position_m) - c)[:2])) for c in centres) for d in got]
+    assert errors, "no detections"
+    if limit_m is not None:
+        assert max(errors) < limit_m
+    else:
+        # Uncompensated, every pose is the one 120 ms later: about 8 m/s x 0.12 s = 0.96 m along the track.
+        assert 0.7 < float(np.median(errors)) < 1.2
