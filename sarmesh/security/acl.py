@@ -93,11 +93,14 @@ def build_access_control(
     robots: Sequence[str],
     operators: Sequence[str] = (),
     relays: Sequence[str] = (),
+    revoked: Iterable[str] = (),
 ) -> dict[str, Any]:
     """The ``access_control`` dict (for ``ZenohConfig.access_control``) of one mission.
 
     ``ncc``, ``robots`` and ``operators`` are certificate CNs (node ids); ``relays`` is a subset of
-    ``robots`` that may forward for others. Raise :class:`ConfigError` for a bad or duplicate id.
+    ``robots`` that may forward for others; ``revoked`` (:func:`sarmesh.security.certs.revoked`) may not
+    appear among them: a node left out gets nothing through (default deny), and that is its revocation.
+    Raise :class:`ConfigError` for a bad, duplicate or revoked id.
     """
     try:
         keys.validate_id(mission, "mission id")
@@ -107,6 +110,9 @@ def build_access_control(
     if not robots:
         raise ConfigError("a mission needs at least one robot")
     _unique_ids(ncc, robots, operators)
+    banned = sorted(set(revoked) & {ncc, *robots, *operators})
+    if banned:
+        raise ConfigError(f"{banned} revoked: take them out of the mission (a replacement gets a new id)")
     strangers = [r for r in relays if r not in robots]
     if strangers:
         raise ConfigError(f"relays {strangers} are not robots of the mission")

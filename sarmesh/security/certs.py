@@ -7,7 +7,14 @@ Every key is EC P-256; every file is PEM. In a directory ``DIR``:
 ``ca.key``          the CA private key (mode 0600; keep it on the machine that issues, never on a robot)
 ``<id>.pem``        a node's certificate: CN = the node id, SAN DNS = the id (+ ``dns``/``ips`` given)
 ``<id>.key``        the node's private key (mode 0600)
+``revoked.json``    ids taken out of the mission (:func:`revoke`): lost or captured robots, departed operators
 ==================  =====================================================================================
+
+Revocation goes by id. Zenoh's access control matches a link by its certificate's CN, so a revoked id
+is left out of the mission's policy (:func:`sarmesh.security.acl.build_access_control` refuses to list
+it) and can never be issued again: a new certificate for the same CN would let the old one back in.
+A replacement robot gets a new id. Nodes enforce the policy they were started with: after a revocation,
+rebuild the policy and restart the routers with it (the NCC first: it is every robot's way in).
 
 Leaves carry extended key usage serverAuth *and* clientAuth because every sarmesh router both listens
 and connects. The role is the subject's OU (``robot``, ``ncc``, ``operator``), the mission the O
@@ -20,6 +27,7 @@ from __future__ import annotations
 
 import datetime as dt
 import ipaddress
+import json
 import os
 import re
 from collections.abc import Iterable
@@ -257,6 +265,46 @@ def _san(node_id: str, dns: Iterable[str], ips: Iterable[str]) -> list[x509.Gene
     return names
 
 
+REVOKED: Final = "revoked.json"
+
+
+def revoked(directory: str | Path) -> dict[str, dict[str, object]]:
+    """The revoked ids of the mission in ``directory`` → what was recorded (empty if none ever were)."""
+    path = Path(directory) / REVOKED
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        return {}
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{path}: cannot read the revocation list: {exc}") from exc
+    entries = data.get("revoked") if isinstance(data, dict) else None
+    if not isinstance(entries, list) or not all(isinstance(e, dict) and isinstance(e.get("id"), str) for e in entries):
+        raise ConfigError(f'{path}: not a revocation list, expected {{"revoked": [{{"id": ...}}, ...]}}')
+    return {str(e["id"]): dict(e) for e in entries}
+
+
+def revoke(directory: str | Path, node_id: str, reason: str = "", *, now: dt.datetime | None = None) -> Path:
+    """Add ``node_id`` to the revocation list in ``directory`` (with its certificate's serial and digest
+    when ``<node_id>.pem`` is there); idempotent. Returns the list's path."""
+    d = Path(directory)
+    load_ca(d)  # only a mission directory holds its revocation list
+    validate_node_id(node_id, "node")
+    entries = revoked(d)
+    if node_id not in entries:
+        entry: dict[str, object] = {"id": node_id, "revoked_at": _now(now).isoformat(timespec="seconds")}
+        if reason:
+            entry["reason"] = reason[:200]
+        pem = d / f"{node_id}.pem"
+        if pem.is_file():
+            cert = load_certificate(pem)
+            entry["serial"] = f"{cert.serial_number:x}"
+            entry["sha256"] = cert.fingerprint(hashes.SHA256()).hex()
+        entries[node_id] = entry
+    body = json.dumps({"revoked": list(entries.values())}, indent=2) + "\n"
+    _write_atomic(d / REVOKED, body.encode(), 0o644)
+    return d / REVOKED
+
+
 def issue(
     directory: str | Path,
     role: str,
@@ -280,6 +328,11 @@ def issue(
     d = Path(directory)
     san = _san(node_id, dns, ips)
     ca_cert, ca_key = load_ca(d)
+    if node_id in revoked(d):
+        raise ConfigError(
+            f"{node_id!r} was revoked ({d / REVOKED}): a new certificate for it would let the old one back in "
+            "(access control goes by the certificate's name); issue one under a new id"
+        )
     out = Issued(d / f"{node_id}.pem", d / f"{node_id}.key")
     _refuse_existing((out.cert, out.key), force)
     t = _now(now)

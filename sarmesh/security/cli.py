@@ -4,7 +4,8 @@ The lead's ``sarmesh/cli.py`` calls :func:`add_commands`::
 
     sarmesh certs init  --dir DIR --mission ID [--days N] [--force]
     sarmesh certs issue --dir DIR --role robot|ncc|operator --id ID [--dns NAME]... [--ip ADDR]... [--force]
-    sarmesh certs acl   --mission ID --ncc ncc --robots a,b [--operators op1] [--relays a] [--out FILE]
+    sarmesh certs acl   --mission ID --ncc ncc --robots a,b [--operators op1] [--relays a] [--pki DIR] [--out FILE]
+    sarmesh certs revoke --dir DIR --id ID [--reason TEXT]
     sarmesh certs show  FILE [--ca CA_PEM]
 """
 
@@ -58,7 +59,7 @@ def _issue(args: argparse.Namespace) -> int:
 
 def _acl(args: argparse.Namespace) -> int:
     from sarmesh.errors import ConfigError
-    from sarmesh.security import acl
+    from sarmesh.security import acl, certs
 
     try:
         policy = acl.build_access_control(
@@ -67,6 +68,7 @@ def _acl(args: argparse.Namespace) -> int:
             robots=_ids(args.robots),
             operators=_ids(args.operators or ""),
             relays=_ids(args.relays or ""),
+            revoked=certs.revoked(args.pki) if args.pki else (),
         )
     except ConfigError as exc:
         print(f"certs acl: {exc}", file=sys.stderr)
@@ -78,6 +80,22 @@ def _acl(args: argparse.Namespace) -> int:
         print(f"wrote the access-control policy ({fmt}) to {args.out}")
     else:
         sys.stdout.write(text)
+    return 0
+
+
+def _revoke(args: argparse.Namespace) -> int:
+    from sarmesh.errors import ConfigError
+    from sarmesh.security import certs
+
+    try:
+        path = certs.revoke(args.dir, args.id, args.reason or "")
+    except ConfigError as exc:
+        print(f"certs revoke: {exc}", file=sys.stderr)
+        return 1
+    print(
+        f"{args.id!r} revoked ({path}). Rebuild the policy (sarmesh certs acl ... --pki {args.dir}) without it and "
+        "restart the routers with it, the NCC first: until then the nodes still admit it."
+    )
     return 0
 
 
@@ -112,7 +130,7 @@ def _show(args: argparse.Namespace) -> int:
 
 
 def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Add ``sarmesh certs {init,issue,acl,show}``."""
+    """Add ``sarmesh certs {init,issue,acl,revoke,show}``."""
     p = sub.add_parser("certs", help="mission CA, node certificates and the Zenoh access-control policy")
     cs = p.add_subparsers(dest="certs_cmd", required=True)
 
@@ -141,11 +159,18 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     q.add_argument("--robots", required=True, help="robot ids, comma-separated")
     q.add_argument("--operators", default="", help="operator ids, comma-separated")
     q.add_argument("--relays", default="", help="robots trusted to forward other nodes' traffic, comma-separated")
+    q.add_argument("--pki", help="the CA directory: refuse ids on its revocation list (sarmesh certs revoke)")
     q.add_argument("--out", help="write here instead of stdout (.toml → TOML)")
     q.add_argument(
         "--format", choices=["json", "toml"], help="json: {access_control: ...}; toml: [zenoh.access_control]"
     )
     q.set_defaults(func=_acl)
+
+    q = cs.add_parser("revoke", help="take an id out of the mission for good (lost or captured robot)")
+    q.add_argument("--dir", required=True, help="directory holding ca.pem / ca.key")
+    q.add_argument("--id", required=True, help="the node id (certificate CN) to revoke")
+    q.add_argument("--reason", help="why, kept in the revocation list")
+    q.set_defaults(func=_revoke)
 
     q = cs.add_parser("show", help="print a certificate's subject, SAN, usages, validity")
     q.add_argument("file")

@@ -3,9 +3,9 @@
 The plan: ``zenoh`` (a ZenohConfig dict), ``mission``, optional ``robot`` (declares its liveliness
 token and does the hello/ack handshake on its own keys), ``subscribe`` (keys whose samples are printed
 as ``got <key> <payload>``), ``puts`` (``[key, payload]`` sent in order once linked, then ``sent``),
-``tries`` (hello attempts, default 40), ``root_ca_only`` (TLS with the CA file and no client
-certificate; bypasses TlsConfig, which requires one). Prints ``open`` or ``refused <error>`` (exit 3),
-``linked`` or ``no link`` (exit 4), then waits for SIGTERM.
+``repeat_s`` (keep re-sending the puts this long), ``tries`` (hello attempts, default 40),
+``root_ca_only`` (TLS with the CA file and no client certificate; bypasses TlsConfig, which requires one).
+Prints ``open`` or ``refused <error>`` (exit 3), ``linked`` or ``no link`` (exit 4), then waits for SIGTERM.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import json
 import signal
 import sys
 import threading
+import time
 from typing import Any
 
 import zenoh
@@ -87,6 +88,11 @@ def main() -> int:
             z.put(key, payload.encode())
         if plan.get("puts"):
             print("sent", flush=True)
+        # ``repeat_s``: keep sending the puts (every 0.1 s) this long, for routes that come up later.
+        until = time.monotonic() + float(plan.get("repeat_s", 0.0))
+        while time.monotonic() < until and not stop.wait(0.1):
+            for key, payload in plan.get("puts", ()):
+                z.put(key, payload.encode())
         stop.wait()
         return 0
     finally:

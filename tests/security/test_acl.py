@@ -146,6 +146,8 @@ def test_a_relay_carries_every_role_and_others_do_not_change() -> None:
         ({"robots": []}, "at least one robot"),
         ({"robots": ["seg1"], "relays": ["seg9"]}, "relays \\['seg9'\\] are not robots"),
         ({"robots": ["seg1"], "ncc": "ca"}, "reserved"),
+        ({"robots": ["seg1", "seg2"], "revoked": ["seg2", "seg9"]}, "\\['seg2'\\] revoked"),
+        ({"robots": ["seg1"], "operators": ["op1"], "revoked": ["op1"]}, "\\['op1'\\] revoked"),
     ],
 )
 def test_bad_inputs_are_config_errors(kw: dict[str, Any], why: str) -> None:

@@ -65,3 +65,29 @@ def test_acl_json_to_stdout_and_toml_file(tmp_path: Path, capsys: pytest.Capture
     assert tomllib.loads(out.read_text()) == {"zenoh": {"access_control": expected}}
     assert run([*argv, "--robots", "a,base"]) == 1
     assert "'base' is both ncc and robot" in capsys.readouterr().err
+
+
+def test_revoke_then_acl_and_issue_refuse_the_id(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    d = str(tmp_path)
+    assert run(["certs", "init", "--dir", d, "--mission", "m"]) == 0
+    assert run(["certs", "issue", "--dir", d, "--role", "robot", "--id", "seg2"]) == 0
+    capsys.readouterr()
+    assert run(["certs", "revoke", "--dir", d, "--id", "seg2", "--reason", "lost in the collapse"]) == 0
+    assert "restart the routers" in capsys.readouterr().out
+    assert run(["certs", "revoke", "--dir", d, "--id", "seg2"]) == 0  # idempotent
+    (entry,) = json.loads((tmp_path / "revoked.json").read_text())["revoked"]
+    assert entry["id"] == "seg2" and entry["reason"] == "lost in the collapse" and len(entry["sha256"]) == 64
+    capsys.readouterr()
+    acl_argv = ["certs", "acl", "--mission", "m", "--robots", "seg1,seg2"]
+    assert run(acl_argv) == 0  # without --pki the list is not consulted
+    capsys.readouterr()
+    assert run([*acl_argv, "--pki", d]) == 1
+    assert "['seg2'] revoked" in capsys.readouterr().err
+    assert run(["certs", "acl", "--mission", "m", "--robots", "seg1", "--pki", d]) == 0
+    capsys.readouterr()
+    assert run(["certs", "issue", "--dir", d, "--role", "robot", "--id", "seg2", "--force"]) == 1
+    assert "new id" in capsys.readouterr().err
+    assert run(["certs", "revoke", "--dir", str(tmp_path / "nowhere"), "--id", "seg1"]) == 1
+    (tmp_path / "revoked.json").write_text("[1, 2]")
+    assert run([*acl_argv, "--pki", d]) == 1
+    assert "revocation list" in capsys.readouterr().err

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -256,6 +257,63 @@ def test_access_control_limits_a_robot_to_its_own_prefix(
         assert arrived == set(forged)  # the baseline: without the policy the same puts do arrive
     ncc.session.zenoh.put(keys.estop(mission), b"halt")
     robot.wait_for(f"got {keys.estop(mission)} halt", 10)
+
+
+@pytest.mark.parametrize("revoked", [True, False], ids=["revoked", "baseline"])
+def test_a_revoked_robot_links_but_nothing_gets_through(
+    pki: Pki, mission: str, nodes: Callable[..., Child], ncc_factory: Callable[..., Ncc], revoked: bool
+) -> None:
+    """seg2's certificate is still valid, so TLS links; out of the policy, nothing passes either way."""
+    robots = ["seg1", "seg3"] if revoked else ["seg1", "seg2", "seg3"]
+    policy = acl.build_access_control(mission, ncc="ncc", robots=robots, revoked=["seg2"] if revoked else [])
+    port = free_port()
+    ncc = ncc_factory(mission, zcfg(port, tls_cfg=tls("ncc", pki.mission), access=policy))
+    ok = nodes(
+        "seg1",
+        {
+            "mission": mission,
+            "robot": "seg1",
+            "zenoh": zcfg(free_port(), (port,), tls_cfg=tls("seg1", pki.mission), access=policy),
+            "subscribe": [keys.estop(mission)],
+        },
+    )
+    ok.wait_for("linked", 20)
+    own = [keys.telemetry(mission, "seg2"), keys.detections(mission, "seg2", "victim")]
+    gone = nodes(
+        "seg2",
+        {
+            "mission": mission,
+            "zenoh": zcfg(free_port(), (port,), tls_cfg=tls("seg2", pki.mission), access=policy),
+            "subscribe": [keys.estop(mission)],
+            "puts": [[k, "mine"] for k in own],
+            "repeat_s": 4.0,
+        },
+    )
+    gone.wait_for("sent", 20)
+    deadline = time.monotonic() + 10
+    while "seg2" not in ncc.link_identities() and time.monotonic() < deadline:
+        time.sleep(0.05)  # links are no samples: poll
+    assert "seg2" in ncc.link_identities(), "the TLS link is up either way"
+    got = f"got {keys.estop(mission)} halt"
+
+    def reached(child: Child) -> bool:
+        return any(got in line for line in child.lines)
+
+    # A subscription can reach the NCC after its link does: put until the permitted robots have it (2 s
+    # of puts at least, so the other one has had every chance too).
+    start = time.monotonic()
+    while time.monotonic() - start < 10 and not (
+        reached(ok) and (revoked or reached(gone)) and time.monotonic() - start >= 2
+    ):
+        ncc.session.zenoh.put(keys.estop(mission), b"halt")
+        time.sleep(0.1)
+    assert reached(ok)
+    if revoked:
+        assert not reached(gone)  # nothing reaches it
+        assert not any(k in own for k in ncc.keys_seen())  # and nothing it kept sending arrived
+    else:
+        assert reached(gone)  # the baseline: the same node in the policy is reached
+        assert ncc.wait(lambda s: {k for k, _ in s} >= set(own), 5)  # and heard
 
 
 @pytest.mark.parametrize("trusted", [True, False], ids=["relay", "not-a-relay"])
