@@ -24,6 +24,7 @@ from sarmesh.ncc.service import NccOptions
 SEEDS = range(5)
 DROPOUT_SEEDS = range(10)  # the first len(SEEDS) give the headline figures, all of them the wider check
 REPLAN_BUDGET_S = NccOptions().replan_budget_s  # what the NCC gives a re-plan
+TIGHT_BUDGET_S = 0.3  # the issue's re-plan target, as a budget
 
 
 def blocks(n: int, density: float, seed: int) -> np.ndarray:
@@ -189,7 +190,7 @@ def dropout() -> None:
     print(
         f"  ours: mean {statistics.mean(r[0] for r in rows):.4f}, worst {max(r[0] for r in rows):.4f} x new bound "
         f"(target <= 1.05; vs walk_lb worst {max(r[4] for r in rows):.4f}); "
-        f"re-plan median {statistics.median(r[1] for r in rows) * 1000:.0f} ms (budget 300 ms, "
+        f"re-plan median {statistics.median(r[1] for r in rows) * 1000:.0f} ms (target <= 300 ms, "
         f"ratio {statistics.median(r[1] for r in rows) / 0.3:.2f})"
     )
     print(
@@ -205,27 +206,30 @@ def dropout() -> None:
 
 
 def budget_effect() -> None:
-    """The same drop-out with and without the re-plan budget, on both map kinds (unbudgeted = baseline)."""
-    print(f"re-plan budget {REPLAN_BUDGET_S} s vs none (drop-out half way; baseline = no budget)")
+    """The same drop-out without a budget (the baseline), with the NCC's default and with a tight 0.3 s one."""
+    budgets = (None, REPLAN_BUDGET_S, TIGHT_BUDGET_S)
+    print(
+        f"re-plan budgets none (baseline) / {REPLAN_BUDGET_S:g} s (NCC default) / {TIGHT_BUDGET_S:g} s, "
+        "drop-out half way:"
+    )
     cases = (("blocks", blocks, SEEDS, 50, 3), ("cells", cells, SEEDS, 50, 3), ("200x200x8", blocks, range(2), 200, 8))
     for name, maker, seeds, n, k in cases:
-        out: dict[bool, list[tuple[float, float]]] = {True: [], False: []}
+        out: dict[float | None, list[tuple[float, float]]] = {b: [] for b in budgets}
         for seed in seeds:
             mission, plan, covered, survivors = half_way(maker, seed, n, k)
-            for budgeted in (False, True):
+            for budget in budgets:
                 t0 = time.perf_counter()
-                re = plan_coverage(
-                    mission, survivors, covered=covered, previous=plan, budget_s=REPLAN_BUDGET_S if budgeted else None
-                )
-                out[budgeted].append((time.perf_counter() - t0, re.makespan_s / re.lower_bound_s))
-        (tb, rb), (tn, rn) = (list(zip(*out[b], strict=True)) for b in (True, False))
-        print(
-            f"  {name:<9} ({len(seeds)} seeds) makespan/bound mean {statistics.mean(rb):.4f} vs "
-            f"{statistics.mean(rn):.4f} "
-            f"(worst {max(rb):.4f} vs {max(rn):.4f}); re-plan median {statistics.median(tb) * 1000:.0f} vs "
-            f"{statistics.median(tn) * 1000:.0f} ms, worst {max(tb) * 1000:.0f} vs {max(tn) * 1000:.0f} ms "
-            f"(time ratio {statistics.median(tb) / statistics.median(tn):.2f})"
-        )
+                re = plan_coverage(mission, survivors, covered=covered, previous=plan, budget_s=budget)
+                out[budget].append((time.perf_counter() - t0, re.makespan_s / re.lower_bound_s))
+        base_t = statistics.median(t for t, _ in out[None])
+        cols = []
+        for budget in budgets:
+            ts, rs = [t for t, _ in out[budget]], [r for _, r in out[budget]]
+            cols.append(
+                f"{statistics.mean(rs):.4f} / {max(rs):.4f} x, {statistics.median(ts) * 1000:.0f} ms "
+                f"(max {max(ts) * 1000:.0f}, ratio {statistics.median(ts) / base_t:.2f})"
+            )
+        print(f"  {name:<9} ({len(seeds)} seeds): " + " | ".join(cols))
 
 
 def maze_shares() -> None:

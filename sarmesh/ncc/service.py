@@ -161,9 +161,10 @@ class NccOptions(cfgmod.Section):
     #: "no GPS fix yet", "e-stop engaged" or "busy" pass); it doubles on every repeat, up to 10 minutes.
     bench_s: Annotated[float, Field(gt=0.0, le=3600.0)] = 15.0
     #: A re-plan (fleet change, operator request) stops searching for shorter walks after this and uses the
-    #: best plan found; the first plan of a mission has no budget. On maps of scattered single-cell obstacles
-    #: a larger budget buys walks a few per cent shorter (README, Benchmarks).
-    replan_budget_s: Annotated[float, Field(gt=0.0, le=600.0)] = 0.3
+    #: best plan found; the first plan of a mission has no budget. It caps the rare long re-plans (a 200x200
+    #: map with 8 robots: 6-8 s without it) while a 50x50 one (~0.2 s here) stays whole on a slower NCC
+    #: computer; tighter budgets cost walk length whenever they bite (README, Benchmarks).
+    replan_budget_s: Annotated[float, Field(gt=0.0, le=600.0)] = 1.0
 
 
 class PanelSection(cfgmod.Section):
