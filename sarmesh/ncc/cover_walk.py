@@ -10,16 +10,21 @@ blocks cost nothing but the unavoidable dead-end revisits.
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 import numpy.typing as npt
 
 from sarmesh.errors import PlanningError
-from sarmesh.ncc.grid_geometry import Cell
+from sarmesh.ncc.grid_geometry import Cell, bfs_path
 from sarmesh.ncc.path_cover_walk import grid_neighbours
 
 _STEPS = ((1, 0), (0, 1), (-1, 0), (0, -1))
+
+
+class _Flags(list[bool]):
+    """One flag per flat cell that is also a set of the flagged cells (``i in flags`` is ``flags[i]``),
+    so :func:`~sarmesh.ncc.grid_geometry.bfs_path` can search for the nearest flagged cell."""
+
+    __contains__ = list.__getitem__  # type: ignore[assignment]
 
 
 def cover_walk(
@@ -41,7 +46,7 @@ def cover_walk(
     reg = region.ravel().tolist()
     offs = (w, 1, -w, -1)
     nbrs = grid_neighbours(traversable) if traversable_nbrs is None else traversable_nbrs
-    unvisited = reg[:]
+    unvisited = _Flags(reg)
     deg = [0] * n
     solid = [0] * n  # blocked/outside/visited 4-neighbours: hugging them leaves no gaps
     remaining = 0
@@ -80,7 +85,8 @@ def cover_walk(
             path.append(cur)
             visit(cur)
             continue
-        leg = _nearest_unvisited(cur, nbrs, unvisited)
+        # The walk stands on a visited cell, so the search's "already at a target" case never applies.
+        leg = bfs_path(cur, nbrs, unvisited)
         if leg is None:
             raise PlanningError(f"{remaining} region cells cannot be reached from {start}")
         for j in leg:
@@ -92,23 +98,3 @@ def cover_walk(
             heading = offs.index(leg[-1] - cur)
         cur = leg[-1]
     return [divmod(i, w) for i in path]
-
-
-def _nearest_unvisited(src: int, nbrs: list[tuple[int, ...]], unvisited: list[bool]) -> list[int] | None:
-    """Shortest path (excluding ``src``) to the nearest unvisited region cell, or None."""
-    prev = {src: -1}
-    q: deque[int] = deque([src])
-    while q:
-        x = q.popleft()
-        for y in nbrs[x]:
-            if y in prev:
-                continue
-            prev[y] = x
-            if unvisited[y]:
-                out = [y]
-                while prev[out[-1]] != src:
-                    out.append(prev[out[-1]])
-                out.reverse()
-                return out
-            q.append(y)
-    return None
