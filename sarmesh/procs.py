@@ -16,6 +16,7 @@ from types import TracebackType
 from typing import IO, Self
 
 from sarmesh.errors import SarmeshError
+from sarmesh.lifetime import Closing
 
 
 def _ephemeral_range() -> tuple[int, int]:
@@ -172,7 +173,7 @@ class Child:
         self.stop()
 
 
-class ProcessGroup:
+class ProcessGroup(Closing):
     """Children that all stop when the group closes, plus a temp directory for their config files."""
 
     def __init__(self) -> None:
@@ -200,14 +201,6 @@ class ProcessGroup:
             child.stop()
         self.children.clear()
         self._tmp.cleanup()
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
 
 
 def ncc_toml(

@@ -12,10 +12,9 @@ import sqlite3
 import threading
 import time
 from pathlib import Path
-from types import TracebackType
-from typing import Self
 
 from sarmesh.errors import StoreError
+from sarmesh.lifetime import Closing
 from sarmesh.middleware import keys
 from sarmesh.middleware.session import Session
 from sarmesh.schemas.codec import decode, encode
@@ -24,7 +23,7 @@ from sarmesh.schemas.detections import Detection3D, DetectionAck
 log = logging.getLogger("sarmesh.outbox")
 
 
-class DetectionOutbox:
+class DetectionOutbox(Closing):
     """Durable, acknowledged delivery of one robot's detections."""
 
     def __init__(
@@ -140,14 +139,6 @@ class DetectionOutbox:
         self._ack_sub.close()
         with self._lock:
             self._db.close()
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
 
 
 def ack(session: Session, robot_id: str, detection_ids: list[str]) -> None:

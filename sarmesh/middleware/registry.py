@@ -20,6 +20,7 @@ from typing import Any
 import zenoh
 
 from sarmesh.errors import KeyGrammarError, MiddlewareError, QueryTimeoutError
+from sarmesh.lifetime import Closing
 from sarmesh.middleware import keys
 from sarmesh.middleware.session import Session, undeclare_quietly
 from sarmesh.middleware.stats import DROPS
@@ -29,7 +30,7 @@ from sarmesh.schemas.robot import RobotDescriptor, Telemetry
 log = logging.getLogger("sarmesh.registry")
 
 
-class Announcer:
+class Announcer(Closing):
     """Makes one robot visible: liveliness token plus descriptor queryable. Close to leave at once."""
 
     def __init__(self, session: Session, descriptor: RobotDescriptor) -> None:
@@ -73,12 +74,6 @@ class Announcer:
         undeclare_quietly(self._token)
         undeclare_quietly(self._queryable)
 
-    def __enter__(self) -> Announcer:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
 
 class FleetEventKind(StrEnum):
     """What happened to a robot in the registry."""
@@ -112,7 +107,7 @@ class RobotEntry:
 FleetListener = Callable[[FleetEvent], None]
 
 
-class Registry:
+class Registry(Closing):
     """The live fleet of one mission, as seen from this node.
 
     Listeners run on the registry's worker thread, never on a Zenoh thread, so they may block briefly.
@@ -294,9 +289,3 @@ class Registry:
             self._tel_sub.close()
         self._work.put(None)
         self._worker.join(timeout=2.0)
-
-    def __enter__(self) -> Registry:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

@@ -6,12 +6,12 @@ import json
 import logging
 import threading
 from collections.abc import Callable
-from types import TracebackType
-from typing import Any, Self, TypeVar
+from typing import Any, TypeVar
 
 import zenoh
 
 from sarmesh.errors import DecodeError, MiddlewareError, QueryTimeoutError, SessionError
+from sarmesh.lifetime import Closing
 from sarmesh.middleware import keys
 from sarmesh.middleware.config import ZenohConfig, zenoh_json
 from sarmesh.middleware.stats import DROPS, DropStats
@@ -105,7 +105,7 @@ def robot_matches_key(msg: Any, key: str) -> str | None:
     return None
 
 
-class Session:
+class Session(Closing):
     """Owns one ``zenoh.Session``. Use as a context manager; ``close()`` may be called twice."""
 
     def __init__(self, cfg: ZenohConfig, mission: str) -> None:
@@ -210,14 +210,6 @@ class Session:
             self._z.close()
         except Exception:
             log.debug("zenoh close failed", exc_info=True)
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
 
 
 def open_session(cfg: ZenohConfig, mission: str) -> Session:

@@ -17,8 +17,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from enum import StrEnum
-from types import TracebackType
-from typing import Any, Self
+from typing import Any
 
 import zenoh
 from pydantic import TypeAdapter, ValidationError
@@ -33,6 +32,7 @@ from sarmesh.errors import (
     TaskRejectedError,
     TaskTimeoutError,
 )
+from sarmesh.lifetime import Closing
 from sarmesh.middleware import keys
 from sarmesh.middleware.session import Session, Subscription, undeclare_quietly
 from sarmesh.middleware.stats import DROPS
@@ -136,7 +136,7 @@ class _Record:
         self.preempts: list[_Record] = []
 
 
-class TaskServer:
+class TaskServer(Closing):
     """Serves ``robots/<id>/tasks`` for one robot. Queries are handled on a named thread, not Zenoh's."""
 
     def __init__(
@@ -434,17 +434,9 @@ class TaskServer:
         self._inbox.put(None)
         self._worker.join(timeout=2.0)
 
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
-
 
 # ------------------------------------------------------------------------------------------------
-class TaskHandle:
+class TaskHandle(Closing):
     """A submitted task as the client sees it. Close (or use as a context manager) to unsubscribe."""
 
     def __init__(self, client: TaskClient, request: TaskRequest) -> None:
@@ -562,12 +554,6 @@ class TaskHandle:
         sub, self._sub = self._sub, None
         if sub is not None:
             sub.close()
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 class TaskClient:

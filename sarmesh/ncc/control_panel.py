@@ -53,8 +53,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
-from types import TracebackType
-from typing import TYPE_CHECKING, Annotated, Any, Literal, Self, TypeVar
+from typing import TYPE_CHECKING, Annotated, Any, Literal, TypeVar
 from urllib.parse import parse_qs, unquote, urlsplit
 
 import numpy as np
@@ -64,6 +63,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID
 from pydantic import BaseModel, ConfigDict, StringConstraints, ValidationError
 
 from sarmesh.errors import CommandRejectedError, ConfigError, SarmeshError
+from sarmesh.lifetime import Closing
 from sarmesh.middleware.safety import EStopBroadcaster
 from sarmesh.ncc.panel_auth import NAME_RE, LoginThrottle, Operators, OperatorSession, SessionTable
 from sarmesh.ncc.victim_registry import _TRANSITIONS, STATES, UnknownEntityError
@@ -295,7 +295,7 @@ def _b64(arr: np.ndarray[Any, Any]) -> str:
     return base64.b64encode(np.ascontiguousarray(arr).tobytes()).decode()
 
 
-class ControlPanel:
+class ControlPanel(Closing):
     """The HTTP control panel over one :class:`NccService`. A context manager; ``close()`` is idempotent."""
 
     def __init__(
@@ -621,14 +621,6 @@ class ControlPanel:
         self._thread.join(timeout=5.0)
         self._estop.close()
         self.sessions.close()
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
 
 
 class _Server(ThreadingHTTPServer):

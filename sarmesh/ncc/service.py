@@ -27,8 +27,7 @@ from collections.abc import Callable, Mapping
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import TracebackType
-from typing import Annotated, Any, ClassVar, Literal, Self, TypeVar
+from typing import Annotated, Any, ClassVar, Literal, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -44,6 +43,7 @@ from sarmesh.errors import (
     StoreError,
     TaskRejectedError,
 )
+from sarmesh.lifetime import Closing
 from sarmesh.middleware import config as cfgmod
 from sarmesh.middleware import keys
 from sarmesh.middleware.outbox import ack
@@ -356,7 +356,7 @@ class _Robot:
 _STOP = ("stop", None)
 
 
-class NccService:
+class NccService(Closing):
     """The NCC on one session. Use as a context manager; ``close()`` is idempotent."""
 
     def __init__(
@@ -979,14 +979,6 @@ class NccService:
         self._dispatcher.close()
         self._queue.put(_STOP)
         self._thread.join(timeout=10.0)
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
 
 
 def _now_ms() -> int:

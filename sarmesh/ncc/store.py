@@ -22,10 +22,10 @@ import time
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from types import TracebackType
 from typing import Any, Literal
 
 from sarmesh.errors import StoreError
+from sarmesh.lifetime import Closing
 from sarmesh.ncc.grid_geometry import Cell
 from sarmesh.ncc.victim_registry import DetectionRecord, MalformedDetectionError, VictimRegistry
 
@@ -81,7 +81,7 @@ class StoredAssignment:
     path: tuple[Cell, ...]
 
 
-class MissionStore:
+class MissionStore(Closing):
     """SQLite mission database. Use as a context manager; ``close()`` is idempotent."""
 
     def __init__(self, path: str | Path, synchronous: Literal["FULL", "NORMAL"] = "FULL") -> None:
@@ -119,12 +119,6 @@ class MissionStore:
         db, self._db = self._db, None
         if db is not None:
             db.close()
-
-    def __enter__(self) -> MissionStore:
-        return self
-
-    def __exit__(self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None) -> None:
-        self.close()
 
     @property
     def db(self) -> sqlite3.Connection:

@@ -14,11 +14,11 @@ import threading
 import time
 from collections import deque
 from pathlib import Path
-from types import TracebackType
-from typing import Any, Self
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from sarmesh.lifetime import Closing
 from sarmesh.middleware import config as cfgmod
 from sarmesh.middleware.outbox import DetectionOutbox
 from sarmesh.middleware.session import Session, Subscription, open_session
@@ -122,7 +122,7 @@ class PoseTracker:
         return self._first.wait(timeout_s)
 
 
-class MeshLink:
+class MeshLink(Closing):
     """One session as a client of the robot's router, its telemetry subscription and its outbox."""
 
     def __init__(
@@ -158,11 +158,3 @@ class MeshLink:
             self._telemetry.close()
         finally:
             self.session.close()
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()

@@ -28,13 +28,13 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from types import TracebackType
-from typing import Any, Self
+from typing import Any
 
 import cv2
 import numpy as np
 
 from sarmesh.errors import ConfigError, LinkError, VisionError
+from sarmesh.lifetime import Closing
 from sarmesh.middleware.backends import BackendURL
 from sarmesh.schemas.geometry import Pose
 from sarmesh.vision._types import AnyArray
@@ -77,15 +77,9 @@ class MonoFrame:
     truth: tuple[SceneObject, ...] = ()
 
 
-class _Device:
+class _Device(Closing):
     def close(self) -> None:
         """Release the device or files (idempotent)."""
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, et: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None) -> None:
-        self.close()
 
 
 class _Source(_Device):

@@ -24,6 +24,7 @@ from typing import Literal
 import numpy as np
 
 from sarmesh.errors import ConfigError, LinkError, VisionError
+from sarmesh.lifetime import Closing
 from sarmesh.schemas.detections import Detection3D
 from sarmesh.schemas.geometry import Pose
 from sarmesh.vision._types import AnyArray
@@ -144,7 +145,7 @@ class _Kept:
     stamp_ms: int
 
 
-class VisionWorker:
+class VisionWorker(Closing):
     """Runs the pipeline and detectors on every frame of ``source`` and hands Detection3D to ``sink``."""
 
     def __init__(
@@ -370,12 +371,6 @@ class VisionWorker:
         if self._thread is not None:
             self._thread.join(timeout=10.0)
         self.source.close()
-
-    def __enter__(self) -> VisionWorker:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def _whole(hits: list[Detection2D], image: AnyArray, margin_px: int = 2) -> list[Detection2D]:

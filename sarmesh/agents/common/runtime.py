@@ -20,6 +20,7 @@ from typing import Annotated, Any, Self
 from pydantic import Field
 
 from sarmesh.geo import GeoOrigin
+from sarmesh.lifetime import Closing
 from sarmesh.middleware.capabilities import CapabilityImpl, EStop, Velocity
 from sarmesh.middleware.config import MissionSection, Section, ZenohConfig
 from sarmesh.middleware.registry import Announcer
@@ -123,7 +124,7 @@ class _Safety:
     lock: threading.Lock = field(default_factory=threading.Lock)
 
 
-class AgentRuntime:
+class AgentRuntime(Closing):
     """Runs one :class:`RobotAgent` on a session until closed."""
 
     def __init__(self, agent: RobotAgent, session: Session, *, telemetry_hz: float = 10.0, endurance_s: float = 3600.0):
@@ -294,9 +295,3 @@ class AgentRuntime:
         self._estop_listener.close()
         self._teleop_sub.close()
         self._telemetry.close()
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

@@ -36,7 +36,6 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from types import TracebackType
 from typing import Any, Generic, TypeVar
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
@@ -75,6 +74,7 @@ from sarmesh.agents.drone.codec import (
 )
 from sarmesh.errors import CommandRejectedError, ConfigError, LinkError, LinkTimeoutError
 from sarmesh.geo import GeoOrigin, wgs84_from_enu
+from sarmesh.lifetime import Closing
 from sarmesh.middleware.backends import BackendURL, parse_url
 
 log = logging.getLogger(__name__)
@@ -639,7 +639,7 @@ class _Mutable:
     seen_s: dict[int, float] = field(default_factory=dict)
 
 
-class MavlinkLink:
+class MavlinkLink(Closing):
     """One MAVLink vehicle behind a URL. Thread-safe; blocking calls take timeouts; ``close()`` twice is fine.
 
     The link acts as a GCS (``source_system`` 255 by default, which is what ArduPilot's GCS failsafe
@@ -728,13 +728,6 @@ class MavlinkLink:
         return cls(url.raw if isinstance(url, BackendURL) else url, **options)
 
     # ------------------------------------------------------------------ lifetime
-    def __enter__(self) -> MavlinkLink:
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
 
     def close(self) -> None:
         """Stop the threads and close the transport (and an owned simulator); idempotent."""

@@ -43,6 +43,7 @@ from sarmesh.agents.segway.codec import (
     UnknownFrameError,
 )
 from sarmesh.errors import CommandRejectedError, ConfigError, LinkError, LinkTimeoutError
+from sarmesh.lifetime import Closing
 from sarmesh.middleware.backends import BackendURL, parse_url
 
 log = logging.getLogger(__name__)
@@ -231,7 +232,7 @@ def bus_specs(url: BackendURL) -> list[_BusSpec]:
     raise ConfigError(f"segway link does not handle scheme {url.scheme!r} in {url.raw!r}")
 
 
-class SegwayLink:
+class SegwayLink(Closing):
     """Commands and odometry for one RMP over CAN; see the module docstring for URLs and threads.
 
     Opening blocks until every powerbase reports (or raises :class:`LinkTimeoutError`). Context
@@ -298,12 +299,6 @@ class SegwayLink:
         return [_BusSpec("socketcand", ch, svc.host, svc.port) for ch in svc.bases]
 
     # -------------------------------------------------------------------------------------- public
-
-    def __enter__(self) -> SegwayLink:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     @property
     def simulator(self) -> Any:

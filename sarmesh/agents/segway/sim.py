@@ -39,6 +39,7 @@ from sarmesh.agents.segway.codec import (
 )
 from sarmesh.agents.segway.socketcand_server import SocketcandServer
 from sarmesh.errors import ConfigError, LinkError
+from sarmesh.lifetime import Closing
 
 log = logging.getLogger(__name__)
 
@@ -387,7 +388,7 @@ class PowerbaseSim:
 # ------------------------------------------------------------------------------------------ service
 
 
-class SimulatorService:
+class SimulatorService(Closing):
     """Simulated powerbases served over socketcand on ``host:port`` (0 = a free port).
 
     ``bases`` = 1 (RMP 200) or 2 (RMP 400, channels ``can0`` front and ``can1`` rear). Context manager;
@@ -421,12 +422,6 @@ class SimulatorService:
         """A ``socketcand://`` link URL for ``channels`` (default: every channel)."""
         chosen = channels or tuple(self.bases)
         return f"socketcand://{self.host}:{self.port}/{','.join(chosen)}"
-
-    def __enter__(self) -> SimulatorService:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     def close(self) -> None:
         self.server.close()

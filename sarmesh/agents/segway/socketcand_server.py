@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from typing import Protocol, TypeVar
 
 from sarmesh.errors import LinkError
+from sarmesh.lifetime import Closing
 
 log = logging.getLogger(__name__)
 
@@ -100,7 +101,7 @@ def parse_send(body: str) -> tuple[int, bytes]:
     return ident, payload
 
 
-class SocketcandServer:
+class SocketcandServer(Closing):
     """Serve ``devices`` (channel name → device) on ``host:port`` (port 0 picks a free one).
 
     Context manager; :meth:`close` is idempotent. Raises :class:`LinkError` if it cannot bind.
@@ -134,12 +135,6 @@ class SocketcandServer:
         self.host, self.port = self._listener.getsockname()[:2]
         self._thread = threading.Thread(target=self._run, name=f"socketcand-server-{self.port}", daemon=True)
         self._thread.start()
-
-    def __enter__(self) -> SocketcandServer:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     @property
     def channels(self) -> tuple[str, ...]:
