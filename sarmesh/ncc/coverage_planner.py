@@ -463,7 +463,18 @@ def _keep_previous(
     lost = [rp.path for rp in previous.robots if rp.robot_id not in current]
     # The lost robots' planned walks, one after another: what is left of them is a ready orphan walk.
     orders = [[c for path in lost for c in path]] if lost else []
-    by_time = split_remaining(cover, own, starts, rates, mask, quick, polish, orphan_orders=orders, deadline=deadline)
+    by_time = split_remaining(
+        cover,
+        own,
+        starts,
+        rates,
+        mask,
+        quick,
+        polish,
+        orphan_orders=orders,
+        deadline=deadline,
+        traversable_nbrs=nbrs[platform],
+    )
     late = deadline is not None and time.perf_counter() > deadline
     by_place = None if late else split_orphans_by_proximity(cover, own, starts, rates, mask, quick, polish)
     options = [s for s in (by_time, by_place) if s is not None]

@@ -28,6 +28,8 @@ import numpy.typing as npt
 
 from sarmesh.ncc.geodesic_distance import step_distances
 from sarmesh.ncc.grid_geometry import Cell
+from sarmesh.ncc.path_cover_walk import grid_neighbours
+from sarmesh.ncc.walk_tour_search import path_between
 
 Walker = Callable[[npt.NDArray[np.bool_], Cell], list[Cell]]
 Polisher = Callable[[list[Cell], npt.NDArray[np.bool_]], list[Cell]]
@@ -44,23 +46,6 @@ class RemainingSplit:
     paths: tuple[tuple[Cell, ...], ...]
 
 
-def _bfs_path(dist_to: npt.NDArray[np.float64], frm: Cell, traversable: npt.NDArray[np.bool_]) -> list[Cell]:
-    """Cells after ``frm`` down to the source of ``dist_to`` (4-adjacent steps, strictly decreasing distance)."""
-    h, w = traversable.shape
-    out: list[Cell] = []
-    cur = frm
-    while dist_to[cur] > 0:
-        r, c = cur
-        for nr, nc in ((r + 1, c), (r - 1, c), (r, c + 1), (r, c - 1)):
-            if 0 <= nr < h and 0 <= nc < w and dist_to[nr, nc] == dist_to[cur] - 1:
-                cur = (nr, nc)
-                break
-        else:  # pragma: no cover - distances from step_distances always descend
-            raise AssertionError("distance field does not descend")
-        out.append(cur)
-    return out
-
-
 def split_remaining(
     cover: npt.NDArray[np.bool_],
     own: Sequence[npt.NDArray[np.bool_]],
@@ -71,6 +56,7 @@ def split_remaining(
     polish: Polisher | None = None,
     orphan_orders: Sequence[Sequence[Cell]] = (),
     deadline: float | None = None,
+    traversable_nbrs: list[tuple[int, ...]] | None = None,
 ) -> RemainingSplit | None:
     """Split ``cover`` among survivors that keep ``own[i]`` (⊆ cover); None if some cover cell is unreachable.
 
@@ -80,6 +66,8 @@ def split_remaining(
     lost robot's planned walk): their orphaned cells, in first-visit order, threaded by shortest transits;
     an order that misses some orphaned cell is ignored. Past ``deadline`` (:func:`time.perf_counter`) each
     survivor's walk is its own walk, a transit and its segment (no other walks are built), in one round.
+    ``traversable_nbrs`` is :func:`~sarmesh.ncc.path_cover_walk.grid_neighbours` of ``traversable`` if the
+    caller has it.
     """
 
     def late() -> bool:
@@ -98,6 +86,8 @@ def split_remaining(
         owner[own[i] & cover & (owner < 0)] = i
     if not pool.any():
         return RemainingSplit(owner=owner, paths=tuple(tuple(p) for p in walks))
+    nbrs = grid_neighbours(traversable) if traversable_nbrs is None else traversable_nbrs
+    w = traversable.shape[1]
     ends = [p[-1] for p in walks]
     d_end = step_distances(traversable, ends)
     # Start the orphan walk at the pool cell nearest to any survivor's walk end.
@@ -184,7 +174,7 @@ def split_remaining(
                 if dq[i, s1 - 1] < dq[i, s0]:
                     seg = seg[::-1]
                 priced[i] = lens[i] + max(min(dq[i, s0], dq[i, s1 - 1]) - 1.0, 0.0) + len(seg)
-                own_first = paths[i] + _join(paths[i][-1], seg, traversable)
+                own_first = paths[i] + _join(paths[i][-1], seg, nbrs, w)
                 rest = own[i] & cover & (own_owner == i)
                 region = rest.copy()
                 for c in seg:
@@ -195,7 +185,7 @@ def split_remaining(
                     paths[i] = own_first  # the walk the cut priced; the others cost new walks
                     continue
                 # Alternatives the cut did not price: segment first, then the own cells; or one walk of both.
-                lead = [starts[i], *_join(starts[i], seg, traversable)]
+                lead = [starts[i], *_join(starts[i], seg, nbrs, w)]
                 seg_first = lead + walk(rest, lead[-1])[1:] if rest.any() else lead
                 merged = walk(region, starts[i])
                 paths[i] = min((own_first, seg_first, merged), key=len)
@@ -262,8 +252,8 @@ def _thread(order: list[Cell], traversable: npt.NDArray[np.bool_]) -> list[Cell]
     return out
 
 
-def _join(at: Cell, seg: list[Cell], traversable: npt.NDArray[np.bool_]) -> list[Cell]:
+def _join(at: Cell, seg: list[Cell], nbrs: list[tuple[int, ...]], w: int) -> list[Cell]:
     """Transit from ``at`` to ``seg[0]`` followed by ``seg`` (``at`` itself excluded)."""
-    leg = _bfs_path(step_distances(traversable, [seg[0]])[0], at, traversable)
+    leg = path_between(at[0] * w + at[1], seg[0][0] * w + seg[0][1], nbrs)
     # leg ends on seg[0]; an empty leg means the walk already stands there.
-    return leg[:-1] + seg if leg else seg[1:]
+    return [divmod(v, w) for v in leg[:-1]] + seg if leg else seg[1:]
